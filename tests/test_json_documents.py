@@ -6,10 +6,17 @@ from __future__ import annotations
 import json
 import os
 import threading
+import time
 import tracemalloc
+from functools import partial
 from pathlib import Path
 
-from tio_data.json_documents import MAX_DEPTH, JsonItem, iter_json_items
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from tio_data.errors import InputDriftError
+from tio_data.json_documents import MAX_DEPTH, BadJsonItem, JsonItem, iter_json_items
 from tio_data.readers import BadItem
 
 
@@ -112,9 +119,167 @@ def test_several_arrays_in_one_pass_and_sizes_measured_per_item(tmp_path: Path) 
     assert [
         (getattr(i, "prefix", None), i.row if isinstance(i, BadItem) else i.index) for i in got
     ] == [
-        (None, 0),
+        ("data.dialogs.item", 0),  # a bad item names its array
         ("data.dialogs.item", 1),
         ("data.questions.item", 0),
         ("data.questions.item", 1),
     ]
     assert got[0].reason == "record_too_large"
+
+
+# ------------------------------------------------------------------ the byte-level splitter
+
+_leaves = (
+    st.none()
+    | st.booleans()
+    | st.integers(min_value=-(1 << 63), max_value=(1 << 63) - 1)
+    | st.floats(allow_nan=False, allow_infinity=False)
+    | st.text(alphabet=st.characters(exclude_categories=["Cs"]), max_size=12)
+)
+_values = st.recursive(
+    _leaves,
+    lambda inner: st.lists(inner, max_size=4)
+    | st.dictionaries(st.text(alphabet='ab"\\[]{}:, ', max_size=3), inner, max_size=4),
+    max_leaves=20,
+)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    items=st.lists(_values, max_size=6),
+    before=st.dictionaries(st.sampled_from(["x", "y", "da", "[]"]), _values, max_size=2),
+    indent=st.sampled_from([None, 0, 2]),
+    ascii_only=st.booleans(),
+    chunk=st.sampled_from([1, 2, 7, 64, 1 << 20]),
+)
+def test_items_equal_json_loads_at_every_chunk_size(
+    tmp_path_factory: pytest.TempPathFactory,
+    items: list,
+    before: dict,
+    indent: int | None,
+    ascii_only: bool,
+    chunk: int,
+) -> None:
+    """For any document json.dumps writes, the items are json.loads(doc)[...]'s, whatever
+    the read size (1 and 7 cut every token), for a top-level list and a nested path with
+    other values (skipped whole) before and after it."""
+    path = tmp_path_factory.mktemp("prop") / "d.json"
+    dump = partial(json.dumps, indent=indent, ensure_ascii=ascii_only)
+    path.write_text(dump(items), encoding="utf-8")
+    got = list(iter_json_items(path, "item", chunk=chunk))
+    assert [(i.index, i.value) for i in got] == list(enumerate(json.loads(dump(items))))
+    doc = {**before, "data": {"pre": before, "dialogs": items, "post": [before]}, "z": before}
+    path.write_text(dump(doc), encoding="utf-8")
+    got = list(iter_json_items(path, ("data.dialogs.item", "z"), chunk=chunk))
+    assert all(isinstance(i, JsonItem) for i in got)
+    want = [("data.dialogs.item", i, v) for i, v in enumerate(json.loads(dump(items)))]
+    assert [(i.prefix, i.index, i.value) for i in got] == [*want, ("z", 0, before)]
+
+
+@pytest.mark.parametrize("chunk", [1, 7, 1 << 20])
+def test_one_bad_value_is_its_items_reject_and_the_rest_is_read(
+    tmp_path: Path, chunk: int
+) -> None:
+    """Numbers out of int64/double range, lone surrogates, NaN, bad UTF-8, broken JSON and
+    too deep nesting inside an item: that item's reject; every other item is read."""
+    bad = [
+        (b'{"n": 9223372036854775808}', "number_out_of_range"),
+        (b'{"n": -9223372036854775809}', "number_out_of_range"),
+        (b'{"n": 1e400}', "number_out_of_range"),
+        (b'{"n": -1' + b"0" * 400 + b".5}", "number_out_of_range"),
+        (b'{"n": 1' + b"0" * 5000 + b"}", "number_out_of_range"),
+        (b'{"t": "what is \\ud800 the biggest"}', "text_invalid"),
+        (b'{"\\udc80": 1}', "text_invalid"),
+        (b'{"n": NaN}', "json_malformed"),
+        (b'{"n": 1 2}', "json_malformed"),
+        (b'{"t": "\xff\xfe"}', "utf8_invalid"),
+        (b"[" * (MAX_DEPTH + 5) + b"]" * (MAX_DEPTH + 5), "json_malformed"),
+    ]
+    good = [
+        b'{"n": 9223372036854775807, "m": -9223372036854775808}',
+        b'{"t": "\\ud83d\\ude00 \\\\ud800", "f": 1.7e308, "e": 1e-400}',
+    ]
+    path = tmp_path / "d.json"
+    path.write_bytes(b"[" + b",\n".join([*good, *(b for b, _ in bad), *good]) + b"]")
+    got = list(iter_json_items(path, "item", chunk=chunk))
+    assert summary(got) == [
+        ("ok", 0, {"n": (1 << 63) - 1, "m": -(1 << 63)}),
+        ("ok", 1, {"t": "\U0001f600 \\ud800", "f": 1.7e308, "e": 0.0}),
+        *[(reason, 2 + k) for k, (_, reason) in enumerate(bad)],
+        ("ok", 2 + len(bad), {"n": (1 << 63) - 1, "m": -(1 << 63)}),
+        ("ok", 3 + len(bad), {"t": "\U0001f600 \\ud800", "f": 1.7e308, "e": 0.0}),
+    ]
+    # the refused item keeps its value (an adapter can still tell which image it was on)
+    assert got[2].value == {"n": 1 << 63} and got[7].value == {"t": "what is \ud800 the biggest"}
+    assert all(b"\xff" not in i.detail.encode() for i in got if isinstance(i, BadItem))
+
+
+def test_an_item_over_the_limit_is_never_held(tmp_path: Path) -> None:
+    """A 40 MB item with a 1 MB limit: refused from its span, memory bounded by the limit
+    plus one read (tracemalloc's peak), the items after it read."""
+    path = tmp_path / "d.json"
+    with path.open("wb") as fh:
+        fh.write(b'[{"a": 1}, {"segmentation": [[')
+        fh.write(b"1.5, " * 8_000_000)
+        fh.write(b'0]], "s": "' + b"x" * 1_000_000 + b'"}, {"a": 2}]')
+    tracemalloc.start()
+    got = summary(list(iter_json_items(path, "item", max_item_bytes=1 << 20)))
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert got == [("ok", 0, {"a": 1}), ("record_too_large", 1), ("ok", 2, {"a": 2})]
+    assert peak < 6 << 20
+
+
+def test_a_long_string_is_split_in_linear_time(tmp_path: Path) -> None:
+    """A 64 MB string item read in 1 KiB reads: each read resumes the string where the
+    previous one stopped (the old reader re-lexed it on every read: quadratic)."""
+    path = tmp_path / "d.json"
+    path.write_bytes(b'[{"v": "' + b"ab\\n" * (16 << 20) + b'"}]')
+    start = time.process_time()
+    (item,) = iter_json_items(path, "item", max_item_bytes=1 << 30, chunk=1024)
+    assert isinstance(item, JsonItem) and len(item.value["v"]) == 48 << 20
+    assert time.process_time() - start < 30  # quadratic would be hours; linear is ~1 s
+
+
+def test_a_document_broken_at_its_first_item_says_so(tmp_path: Path) -> None:
+    path = tmp_path / "d.json"
+    for text, where in [
+        ('[{"a": 1', "before the first item"),
+        ('{"annotations": [{"a": 1}, {"a": 2}', "after item 1 of annotations"),
+        ('{"annotations": [{"a": 1}] "x": 2}', "after item 0 of annotations"),
+    ]:
+        path.write_text(text)
+        prefix = "annotations.item" if "annotations" in text else "item"
+        bad = list(iter_json_items(path, prefix))[-1]
+        assert isinstance(bad, BadJsonItem) and bad.reason == "file_unreadable", bad
+        assert bad.prefix is None and where in bad.detail and "-1" not in bad.detail
+
+
+def test_a_bom_is_read_and_outside_values_are_checked(tmp_path: Path) -> None:
+    path = tmp_path / "d.json"
+    path.write_bytes(b'\xef\xbb\xbf{"v": 1, "annotations": [1, 2]}')
+    assert summary(list(iter_json_items(path, "annotations.item"))) == [
+        ("ok", 0, 1),
+        ("ok", 1, 2),
+    ]
+    for text in ['{"v": tru, "annotations": []}', '{"annotations": [1,]}', "[1] [2]", "[1}"]:
+        path.write_text(text)
+        assert list(iter_json_items(path, "annotations.item"))[-1].reason == "file_unreadable"
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ('{"annotations": {"0": {"image_id": "1"}}}', "annotations is an object, not an array"),
+        ('{"annotations": "none"}', "annotations is a string, not an array"),
+        ('{"images": []}', "the document has no array at annotations"),
+        ('{"x": {"annotations": []}}', "the document has no array at annotations"),
+    ],
+)
+def test_no_array_at_the_path_is_a_drift(tmp_path: Path, text: str, message: str) -> None:
+    path = tmp_path / "d.json"
+    path.write_text(text)
+    with pytest.raises(InputDriftError, match=f"^the/rel.json: {message}$"):
+        list(iter_json_items(path, "annotations.item", name="the/rel.json"))
+    path.write_text('{"annotations": []}')
+    assert list(iter_json_items(path, "annotations.item")) == []

@@ -3,31 +3,68 @@
 
 :func:`iter_json_items` yields the items of the array found at a path of the document
 (ijson's prefix syntax: ``"item"`` for a top-level list, ``"data.dialogs.item"``,
-``"annotations.item"``), one at a time, with their 0-based index; memory is bounded by
-one item. Like the line readers it never raises on bad input: a path that is not a
-regular file, a document that is malformed or cut short ends the stream with one
-:class:`~tio_data.readers.BadItem` at the index of the first item it could not read, and
-an item larger than ``max_item_bytes`` (measured by the bytes the parser consumed) is a
-``record_too_large`` item.
+``"annotations.item"``; a path without ``item``, e.g. ``"split"``, yields the one value
+there), one at a time, with their 0-based index; memory is bounded by one item plus one
+read. Like the line readers it never raises on bad records: a path that is not a regular
+file, a document that is cut short or whose structure is broken ends the stream with one
+:class:`BadJsonItem` at the index of the first item it could not read. One bad item is
+that item's reject only, and the rest of the document is read:
 
-ijson (its C backend, yajl2) is a dependency for this: the standard library has no
-streaming JSON parser, and polars/pyarrow read JSON lines, not one nested document.
+* more than ``max_item_bytes`` bytes: ``record_too_large``, never held whole nor parsed;
+* not JSON (including ``NaN``/``Infinity``), or nested deeper than :data:`MAX_DEPTH`:
+  ``json_malformed``; not UTF-8: ``utf8_invalid`` (as the line readers say);
+* an integer outside int64 or a number that is not a finite double (``1e400``):
+  ``number_out_of_range``; a lone surrogate escape (``"\\ud800"``): ``text_invalid``
+  (such a string cannot be written to a shard). Such an item keeps its parsed value in
+  :attr:`BadJsonItem.value`, so that an adapter can still tell which image it was on.
+
+A document that holds no array at a path that ends in ``item`` (``annotations`` is an
+object or a string, or missing) is a schema drift, not bad data: once the document has
+been read to its end, :class:`~tio_data.errors.InputDriftError` is raised naming the path
+(every adapter reads arrays that its layout requires).
+
+How (no parser of the whole document): a byte-level splitter finds the byte span of each
+item, with compiled regexes over 1 MiB reads (time linear in the document, a string cut by
+a read resumes where it stopped), tracking brackets only inside an item; each item is then
+parsed by the standard library's ``json`` (C speed). ijson was used before: its C backend
+stops the whole document at one big number, and the event stream built into Python objects
+was the parse's main cost.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import json
+import math
+import re
+from collections.abc import Generator, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO
 
-import ijson
-from ijson.common import ObjectBuilder
-
+from tio_data.errors import InputDriftError
 from tio_data.readers import DEFAULT_MAX_RECORD_BYTES, GZIP_MAGIC, BadItem
 from tio_data.safe_io import NotRegularFileError, open_regular
 
-__all__ = ["JsonItem", "iter_json_items"]
+__all__ = ["MAX_DEPTH", "BadJsonItem", "JsonItem", "iter_json_items"]
+
+MAX_DEPTH = 128  # levels from the document's root; a record is a few levels deep
+CHUNK = 1 << 20  # bytes per read
+_MAX_KEY_BYTES = 4096  # a longer key is kept to its end unread: it matches no path
+
+_WS = re.compile(rb"[ \t\n\r]*+")
+# inside a container: everything but brackets, complete strings included (a string cut by
+# the end of the buffer stops the match at its quote)
+_SKIP = re.compile(rb'(?:[^"\[\]{}]++|"(?:[^"\\]++|\\.)*+")*+', re.DOTALL)
+_STRING_BODY = re.compile(rb'(?:[^"\\]++|\\.)*+', re.DOTALL)
+_BARE = re.compile(rb'[^ \t\n\r,:\[\]{}"]*+')  # a number or a literal
+_SCALAR = re.compile(rb"-?(?:0|[1-9][0-9]*)(?:\.[0-9]+)?(?:[eE][-+]?[0-9]+)?|true|false|null")
+# what may hold a number out of range (19+ digits, a 3-digit exponent) or a surrogate
+# escape: only then is an item parsed again with checks (false positives only cost time)
+_SUSPECT = re.compile(rb"[0-9]{19}|[eE][-+]?[0-9]{3}|\\u[dD][89a-fA-F]")
+_INT64 = (-(1 << 63), 1 << 63)
+_KINDS = {ord("{"): "an object", ord('"'): "a string", ord("t"): "a boolean"}
+_KINDS |= {ord("f"): "a boolean", ord("n"): "null"}
+_CLOSER = {ord("["): ord("]"), ord("{"): ord("}")}
 
 
 @dataclass(frozen=True)
@@ -37,129 +74,421 @@ class JsonItem:
     prefix: str = "item"  # which array (when several are read in one pass)
 
 
-class _CountingReader:
-    """A file wrapper counting the bytes the parser has consumed (for item sizes)."""
+@dataclass(frozen=True)
+class BadJsonItem(BadItem):
+    """A bad item (``row`` its index), or the unreadable rest of the document."""
 
-    def __init__(self, fh: BinaryIO) -> None:
-        self._fh = fh
-        self.consumed = 0
-
-    def read(self, size: int = -1) -> bytes:
-        data = self._fh.read(size)
-        self.consumed += len(data)
-        return data
+    prefix: str | None = None  # the item's array; None: the document itself
+    value: Any = None  # the parsed value of an item refused for a number or a text
 
 
 def iter_json_items(
-    path: Path, prefix: str | tuple[str, ...], *, max_item_bytes: int = DEFAULT_MAX_RECORD_BYTES
-) -> Iterator[JsonItem | BadItem]:
+    path: Path,
+    prefix: str | tuple[str, ...],
+    *,
+    max_item_bytes: int = DEFAULT_MAX_RECORD_BYTES,
+    name: str | None = None,
+    chunk: int = CHUNK,
+) -> Iterator[JsonItem | BadJsonItem]:
     """The items of the array at ``prefix`` of the JSON document at ``path`` (or of the
     arrays at several prefixes, in document order, in one pass: :attr:`JsonItem.prefix`
-    says which; a bad item's ``row`` is the index in the array being read)."""
+    says which; a bad item's ``row`` is the index in the array being read). ``name``: how
+    an :class:`InputDriftError` names the file (default: its name)."""
     prefixes = (prefix,) if isinstance(prefix, str) else tuple(prefix)
     try:
         fh = open_regular(path)
     except NotRegularFileError as exc:
-        yield BadItem("file_unreadable", f"not a regular file ({exc.what})", row=0)
+        yield BadJsonItem("file_unreadable", f"not a regular file ({exc.what})", row=0)
         return
     except OSError as exc:
-        yield BadItem("file_unreadable", f"the file cannot be opened ({exc.strerror})", row=0)
+        yield BadJsonItem(
+            "file_unreadable", f"the file cannot be opened ({exc.strerror})", row=0
+        )
         return
     with fh:
         if fh.read(2) == GZIP_MAGIC:
-            yield BadItem(
+            yield BadJsonItem(
                 "file_unreadable",
                 "a compressed JSON document is not read (decompress it first)",
                 row=0,
             )
             return
         fh.seek(0)
-        yield from _items(_CountingReader(fh), prefixes, max_item_bytes)
+        splitter = _Splitter(_Buffer(fh, chunk), prefixes, max_item_bytes)
+        yield from _items(splitter, prefixes)
+    if splitter.complete:
+        missing = splitter.missing_arrays()
+        if missing:
+            raise InputDriftError(f"{name or path.name}: {missing}")
 
 
-MAX_DEPTH = 128  # a record is a few levels deep; ijson's memory grows with depth squared
-_READ = 1024  # bytes per parser read (see _values)
-
-
-class _TooDeep(ValueError):
-    pass
-
-
-def _values(reader: _CountingReader, prefixes: tuple[str, ...]) -> Iterator[tuple[str, Any, int]]:
-    """ijson's ``items`` for several prefixes in one pass, as (prefix, value, bytes the
-    item took), built here from its events so that nesting is bounded: the C backend's
-    memory grows with the square of the depth (a 20,000-deep ``[[[...`` takes a gigabyte),
-    so a document deeper than :data:`MAX_DEPTH` stops at the first event past it."""
-    depth = 0
-    builder: ObjectBuilder | None = None
-    start = 0
-    started_at = 0  # bytes consumed when the current item's first event came
-    current = ""
-    wanted = set(prefixes)
-    last = 0  # bytes consumed at the previous event (a scalar item's size is the gap)
-    # 1 KiB reads: the C backend turns a whole read into events at once, each carrying
-    # its prefix, so one read of "[[[[..." costs (read size)^2; 1 KiB keeps that to a few
-    # MB before the depth check stops it, for about 1.4x the time of 64 KiB reads
-    for path, event, value in ijson.parse(reader, use_float=True, buf_size=_READ):
-        opens = event in ("start_map", "start_array")
-        if opens:
-            depth += 1
-            if depth > MAX_DEPTH:
-                raise _TooDeep(f"nested deeper than {MAX_DEPTH} levels")
-        elif event in ("end_map", "end_array"):
-            depth -= 1
-        if builder is not None:
-            builder.event(event, value)
-            if depth < start:
-                yield current, builder.value, reader.consumed - started_at
-                builder = None
-        elif path in wanted:
-            if opens:
-                builder, start, started_at, current = ObjectBuilder(), depth, reader.consumed, path
-                builder.event(event, value)
-            elif event not in ("map_key", "end_map", "end_array"):
-                yield path, value, reader.consumed - last
-        last = reader.consumed
-
-
-def _items(
-    reader: _CountingReader, prefixes: tuple[str, ...], limit: int
-) -> Iterator[JsonItem | BadItem]:
+def _items(splitter: _Splitter, prefixes: tuple[str, ...]) -> Iterator[JsonItem | BadJsonItem]:
     counts = dict.fromkeys(prefixes, 0)
-    index = 0
+    last = prefixes[0]
     try:
-        for prefix, value, size in _values(reader, prefixes):
-            index = counts[prefix]
-            counts[prefix] += 1
-            if size > limit + _READ:  # an item's size is known to within one read
-                yield BadItem(
-                    "record_too_large",
-                    f"item {index} is larger than the limit of {limit} bytes",
-                    row=index,
-                )
-            else:
-                yield JsonItem(index, value, prefix)
-            index += 1
-    except ijson.IncompleteJSONError as exc:
-        yield BadItem(
-            "file_unreadable",
-            f"the document is cut short or malformed after item {index - 1}: {_message(exc)}",
-            row=index,
+        for span in splitter.spans():
+            last = span.prefix
+            index = counts[last]
+            counts[last] += 1
+            yield _parsed(span, index)
+    except _Broken as exc:
+        what = "cut short" if exc.cut else f"malformed ({exc})"
+        yield BadJsonItem(
+            exc.reason,
+            f"the document is {what} {_where(counts[last], last)}",
+            row=counts[last],
+            prefix=None,
         )
-    except ijson.JSONError as exc:
-        yield BadItem("json_malformed", f"the document is not JSON: {_message(exc)}", row=index)
-    except _TooDeep as exc:
-        yield BadItem("json_malformed", f"the document is {exc}", row=index)
-    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:
-        # ValueError: ijson's backends raise it on some invalid input (bad UTF-8, numbers)
-        yield BadItem(
+    except OSError as exc:
+        yield BadJsonItem(
             "file_unreadable",
-            f"the rest of the document cannot be read ({type(exc).__name__})",
-            row=index,
+            f"the rest of the document cannot be read ({exc.strerror or type(exc).__name__}) "
+            f"{_where(counts[last], last)}",
+            row=counts[last],
+            prefix=None,
         )
 
 
-def _message(exc: Exception) -> str:
-    """The parser's message without quoting the document's bytes."""
-    text = str(exc).split("\n", 1)[0]
-    return text[:120] if "'" not in text and '"' not in text else type(exc).__name__
+def _where(count: int, prefix: str) -> str:
+    array = "" if prefix == "item" else f" of {prefix.removesuffix('.item')}"
+    return f"after item {count - 1}{array}" if count else f"before the first item{array}"
+
+
+# --------------------------------------------------------------------------- one item
+
+
+@dataclass(frozen=True)
+class _Span:
+    prefix: str
+    data: bytes | None  # None: over the size limit, not kept
+    size: int
+    too_deep: bool
+    limit: int
+
+
+class _Refused(ValueError):
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(detail)
+        self.reason = reason
+
+
+def _no_constant(name: str) -> Any:
+    raise _Refused("json_malformed", f"not JSON: {name} is not a JSON number")
+
+
+def _int64(text: str) -> int:
+    if len(text) > 20 or not _INT64[0] <= (value := int(text)) < _INT64[1]:
+        raise _Refused("number_out_of_range", "an integer is outside the 64-bit range")
+    return value
+
+
+def _finite(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        raise _Refused("number_out_of_range", "a number is beyond the range of a double")
+    return value
+
+
+def _parsed(span: _Span, index: int) -> JsonItem | BadJsonItem:
+    """One item's value, or its reject (the reasons in the module docstring)."""
+
+    def bad(reason: str, detail: str, value: Any = None) -> BadJsonItem:
+        detail = f"item {index}: {detail}"
+        return BadJsonItem(reason, detail, row=index, prefix=span.prefix, value=value)
+
+    if span.data is None:
+        return bad("record_too_large", f"{span.size} bytes, over the limit of {span.limit}")
+    if span.too_deep:
+        return bad("json_malformed", f"nested deeper than {MAX_DEPTH} levels")
+    try:
+        text = span.data.decode("utf-8")
+    except UnicodeDecodeError as exc:  # the detail must not carry the file's bytes
+        return bad("utf8_invalid", f"not UTF-8 at byte {exc.start} of the item")
+    suspect = _SUSPECT.search(span.data) is not None
+    checks: dict[str, Any] = {"parse_int": _int64, "parse_float": _finite} if suspect else {}
+    try:
+        value = json.loads(text, parse_constant=_no_constant, **checks)
+    except _Refused as exc:
+        return bad(exc.reason, str(exc), _lenient(text) if checks else None)
+    except RecursionError:
+        return bad("json_malformed", "not JSON: nested too deeply to parse")
+    except ValueError as exc:  # JSONDecodeError: a position only
+        return bad("json_malformed", f"not JSON: {exc}")
+    if suspect:
+        try:
+            json.dumps(value, ensure_ascii=False).encode("utf-8")
+        except UnicodeEncodeError:
+            return bad("text_invalid", "a string has a lone surrogate (not Unicode text)", value)
+    return JsonItem(index, value, span.prefix)
+
+
+def _lenient(text: str) -> Any:
+    """The item's value with its big numbers as they are (for the adapter's peek)."""
+    try:
+        return json.loads(text, parse_int=lambda s: int(s) if len(s) <= 4300 else None)
+    except (ValueError, RecursionError):
+        return None
+
+
+# --------------------------------------------------------------------------- splitter
+
+
+class _Broken(ValueError):
+    """The document's structure is broken (``cut``: it ends too early)."""
+
+    def __init__(
+        self, detail: str = "", *, cut: bool = False, reason: str = "file_unreadable"
+    ) -> None:
+        super().__init__(detail)
+        self.cut, self.reason = cut, reason
+
+
+class _Buffer:
+    """The document's bytes read so far that are still needed, addressed by absolute
+    offset. ``hold`` (an offset) keeps the bytes from there on (an item being split),
+    until more than ``hold_limit`` of them would be kept (``held_over`` then)."""
+
+    def __init__(self, fh: BinaryIO, chunk: int) -> None:
+        self.fh, self.chunk = fh, max(1, chunk)
+        self.data = bytearray()
+        self.base = 0  # offset of data[0]
+        self.hold: int | None = None
+        self.hold_limit = 0
+        self.held_over = False
+
+    @property
+    def end(self) -> int:
+        return self.base + len(self.data)
+
+    def more(self, pos: int) -> bool:
+        """Read on (False at the end of the file); bytes before ``pos`` (and before the
+        hold) are dropped."""
+        if self.hold is not None and pos - self.hold > self.hold_limit:
+            self.hold, self.held_over = None, True
+        keep = pos if self.hold is None else self.hold
+        if keep > self.base:
+            del self.data[: keep - self.base]
+            self.base = keep
+        new = self.fh.read(self.chunk)
+        if not new:
+            return False
+        self.data += new
+        return True
+
+    def start_hold(self, pos: int, limit: int) -> None:
+        self.hold, self.hold_limit, self.held_over = pos, limit, False
+
+    def take(self, start: int, end: int) -> bytes | None:
+        """The held bytes ``[start, end)`` (None if they were over the limit); ends the hold."""
+        kept = None if self.held_over else bytes(self.data[start - self.base : end - self.base])
+        self.hold, self.held_over = None, False
+        return kept
+
+    def byte(self, pos: int) -> int | None:
+        """The first byte at or after ``pos`` that is not whitespace, and its offset (None
+        at the end of the file)."""
+        while True:
+            m = _WS.match(self.data, pos - self.base)
+            pos = self.base + m.end()
+            if pos < self.end:
+                return pos
+            if not self.more(pos):
+                return None
+
+    def string_end(self, pos: int) -> int:
+        """The offset after the closing quote of the string whose body starts at ``pos``."""
+        while True:
+            pos = self.base + _STRING_BODY.match(self.data, pos - self.base).end()
+            if pos < self.end and self.data[pos - self.base] == 0x22:
+                return pos + 1
+            if not self.more(pos):  # pos is the end, or a backslash cut from what it escapes
+                raise _Broken(cut=True)
+
+    def bare_end(self, pos: int) -> int:
+        while True:
+            pos = self.base + _BARE.match(self.data, pos - self.base).end()
+            if pos < self.end or not self.more(pos):
+                return pos
+
+    def container_end(self, pos: int, depth: int) -> tuple[int, bool]:
+        """(offset after the container opening at ``pos``, whether it is nested deeper
+        than :data:`MAX_DEPTH` from the root, ``depth`` being its own level). Brackets must
+        match, up to that depth."""
+        stack = bytearray([self.data[pos - self.base]])
+        extra = 0  # levels beyond MAX_DEPTH (not type-checked: the item is refused anyway)
+        too_deep = depth > MAX_DEPTH
+        pos += 1
+        while True:
+            pos = self.base + _SKIP.match(self.data, pos - self.base).end()
+            if pos == self.end:
+                if not self.more(pos):
+                    if too_deep:  # what the item is, whatever follows
+                        deep = f"nested deeper than {MAX_DEPTH} levels"
+                        raise _Broken(deep, reason="json_malformed")
+                    raise _Broken(cut=True)
+                continue
+            c = self.data[pos - self.base]
+            if c == 0x22:  # a string cut by the end of the buffer
+                pos = self.string_end(pos + 1)
+                continue
+            pos += 1
+            if c in _CLOSER:
+                if depth + len(stack) + extra > MAX_DEPTH:
+                    extra += 1
+                    too_deep = True
+                else:
+                    stack.append(c)
+            elif extra:
+                extra -= 1
+            elif _CLOSER[stack.pop()] != c:
+                raise _Broken("brackets do not match")
+            elif not stack:
+                return pos, too_deep
+
+    def value_end(self, pos: int, depth: int) -> tuple[int, bool]:
+        """(offset after the value starting at ``pos``, nested too deep)."""
+        c = self.data[pos - self.base]
+        if c in _CLOSER:
+            return self.container_end(pos, depth)
+        if c == 0x22:
+            return self.string_end(pos + 1), False
+        end = self.bare_end(pos)
+        if end == pos:
+            raise _Broken("a value is missing")
+        return end, False
+
+
+@dataclass
+class _Frame:
+    opener: int  # "{" or "["
+    path: tuple[str, ...]
+    state: str  # key, colon, value, next (a comma or the end)
+    first: bool = True  # nothing read in it yet (an empty container may close)
+    key: str = ""  # the key being read ("\0": one that cannot be read, matching no path)
+
+
+class _Splitter:
+    """The spans of the wanted items, found by walking the document's structure along the
+    wanted paths (keys, colons, commas and brackets there) and skipping every other value
+    whole; see the module docstring."""
+
+    def __init__(self, buf: _Buffer, prefixes: tuple[str, ...], limit: int) -> None:
+        self.buf, self.limit = buf, limit
+        self.wanted = {tuple(p.split(".")): p for p in prefixes}
+        self.on_path = {w[:k] for w in self.wanted for k in range(len(w))}
+        # arrays the wanted items are in: the kind of the value first seen there
+        self.arrays: dict[tuple[str, ...], str | None] = {
+            w[:-1]: None for w in self.wanted if w[-1] == "item"
+        }
+        self.complete = False
+
+    def missing_arrays(self) -> str | None:
+        for path, kind in self.arrays.items():
+            if kind != "an array":
+                where = ".".join(path) or "the document's top level"
+                if kind is None:
+                    return f"the document has no array at {where}"
+                return f"{where} is {kind}, not an array"
+        return None
+
+    def spans(self) -> Iterator[_Span]:
+        buf = self.buf
+        frames: list[_Frame] = []
+        while buf.end < 3 and buf.more(0):
+            pass
+        pos = buf.byte(3 if buf.data.startswith(b"\xef\xbb\xbf") else 0)  # a UTF-8 BOM
+        done = False  # the root value has been read
+        while True:
+            if pos is None:
+                if done:
+                    self.complete = True
+                    return
+                raise _Broken(cut=True)
+            if done:
+                raise _Broken("data after the document's end")
+            c = buf.data[pos - buf.base]
+            frame = frames[-1] if frames else None
+            if frame is None or frame.state == "value":
+                path = () if frame is None else (*frame.path, frame.key)
+                if frame is not None and frame.opener == 0x5B:
+                    path = (*frame.path, "item")
+                    if c == 0x5D and frame.first:  # an empty array
+                        pos, done = self._close(frames, pos)
+                        continue
+                pos, opened = yield from self._value(path, pos, len(frames) + 1)
+                if opened is not None:
+                    frames.append(_Frame(c, path, "key" if c == 0x7B else "value"))
+                elif frame is None:
+                    done = True
+                else:
+                    frame.state = "next"
+            elif frame.state == "key":
+                if c == 0x7D and frame.first:
+                    pos, done = self._close(frames, pos)
+                    continue
+                if c != 0x22:
+                    raise _Broken("a key is not a string")
+                pos = self._key(frame, pos)
+                frame.state = "colon"
+            elif frame.state == "colon":
+                if c != 0x3A:
+                    raise _Broken("a colon is missing")
+                frame.state, pos = "value", pos + 1
+            else:  # next
+                if c == 0x2C:
+                    frame.state = "key" if frame.opener == 0x7B else "value"
+                    frame.first, pos = False, pos + 1
+                elif c == _CLOSER[frame.opener]:
+                    pos, done = self._close(frames, pos)
+                    continue
+                else:
+                    raise _Broken("a comma is missing")
+            pos = buf.byte(pos)
+
+    def _close(self, frames: list[_Frame], pos: int) -> tuple[int | None, bool]:
+        """Close the innermost container at ``pos``: (next token's offset, root done)."""
+        frames.pop()
+        if frames:
+            frames[-1].state = "next"
+        return self.buf.byte(pos + 1), not frames
+
+    def _key(self, frame: _Frame, pos: int) -> int:
+        buf = self.buf
+        buf.start_hold(pos, _MAX_KEY_BYTES)
+        end = buf.string_end(pos + 1)
+        raw = buf.take(pos, end)
+        try:
+            frame.key = "\0" if raw is None else str(json.loads(raw.decode("utf-8")))
+        except ValueError:  # not UTF-8 or a bad escape: a key no path names
+            frame.key = "\0"
+        return end
+
+    def _value(
+        self, path: tuple[str, ...], pos: int, depth: int
+    ) -> Generator[_Span, None, tuple[int, int | None]]:
+        """Read the value at ``pos`` (its path ``path``): yield it if wanted, skip it, or
+        return (its own offset, its opener) when it is a container to walk into."""
+        buf = self.buf
+        c = buf.data[pos - buf.base]
+        if path in self.arrays:
+            kind = "an array" if c == 0x5B else _KINDS.get(c, "a number")
+            if self.arrays[path] != "an array":
+                self.arrays[path] = kind
+        prefix = self.wanted.get(path)
+        if prefix is not None:
+            buf.start_hold(pos, self.limit)
+            end, too_deep = buf.value_end(pos, depth)
+            data = buf.take(pos, end)
+            kept = data if end - pos <= self.limit else None
+            yield _Span(prefix, kept, end - pos, too_deep, self.limit)
+            return end, None
+        if path in self.on_path and (c == 0x5B or c == 0x7B) and depth <= MAX_DEPTH:
+            return pos + 1, c
+        if c in _CLOSER or c == 0x22:
+            return buf.value_end(pos, depth)[0], None
+        buf.start_hold(pos, 64)  # a number or literal is checked, not parsed
+        end = buf.value_end(pos, depth)[0]
+        raw = buf.take(pos, end)
+        if raw is None or _SCALAR.fullmatch(raw) is None:
+            raise _Broken("a value is not JSON")
+        return end, None
