@@ -484,7 +484,7 @@ def test_document_split_must_match_the_file_name(tmp_path: Path) -> None:
 
 def test_a_document_without_dialogs_stops_the_build(tmp_path: Path) -> None:
     write_doc(tmp_path, "val", {"version": "1.0", "split": "val2018", "data": {}})
-    with pytest.raises(InputDriftError, match="no dialogs"):
+    with pytest.raises(InputDriftError, match="has no array at data"):
         read_all(make_adapter(tmp_path), tmp_path)
 
 

@@ -411,8 +411,31 @@ class Adapter(ABC):
         prov = Provenance(file=f.rel, line=line, row=row, item=item)
         return Reject.at(self.source, prov, code, detail, record_id=record_id, split=f.split)
 
-    def reject_bad(self, f: InputFile, bad: BadItem) -> Reject:
-        return self.reject(f, bad.reason, bad.detail, line=bad.line, row=bad.row)
+    def reject_bad(
+        self,
+        f: InputFile,
+        bad: BadItem,
+        ctx: ReadContext | None = None,
+        *,
+        peek: Callable[[], ImagePeek] | None = None,
+    ) -> Reject:
+        """A reader's bad item as a reject; with ``peek`` (and ``ctx``) the reject says
+        which image the item was on when its value could be parsed (an item refused for a
+        number or a text: :class:`tio_data.json_documents.BadJsonItem`), so that a bad
+        evaluation item still excludes its image."""
+        if peek is None or ctx is None:
+            return self.reject(f, bad.reason, bad.detail, line=bad.line, row=bad.row)
+        image_id, sha256 = self._peek(peek, f.split, ctx)
+        prov = Provenance(file=f.rel, line=bad.line, row=bad.row)
+        return Reject.at(
+            self.source,
+            prov,
+            bad.reason,
+            bad.detail,
+            split=f.split,
+            image_id=image_id,
+            image_sha256=sha256,
+        )
 
     def json_lines(
         self, f: InputFile, ctx: ReadContext

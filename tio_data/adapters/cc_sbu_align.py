@@ -10,9 +10,12 @@ The annotations are streamed (:func:`tio_data.json_documents.iter_json_items`, p
 recipe's ``images`` says otherwise; images are ``image/{image_id}.jpg`` under it, the id as
 written in the file. Every record is in split ``train`` (the source has no evaluation split).
 
-* ``image_id`` is a string of digits (a real file: ``"2"``, ``"3"``, ...): the global image id is
-  ``cc_sbu_align.{int(image_id)}``; anything else is ``image_id_malformed`` (checked before
-  the id is used in a path).
+* ``image_id`` is a string of digits (a real file: ``"2"``, ``"3"``, ...) in its canonical
+  form: the global image id is ``cc_sbu_align.{int(image_id)}``; anything else (``"5\n"``,
+  ``"05"``, ``" 5"``, ``"+5"``) is ``image_id_malformed`` (checked before the id is used in a
+  path: two spellings of one id would be two records on one image under two file names).
+* ``annotations`` must be an array: an object or a string there stops the build
+  (:class:`~tio_data.errors.InputDriftError`, from the reader), as VisDial's drift does.
 * Each entry is one record, as TiO counted pairs. Copies of ``filter_cap.json`` exist in which
   an ``image_id`` appears several times: a further entry with another caption is a record of
   its own with the id ``{image_id}-{k}`` (:class:`~tio_data.adapters.llava.OccurrenceIds`), an
@@ -55,7 +58,9 @@ from tio_data.text import clean_text
 
 ANNOTATIONS = "filter_cap.json"
 IMAGE_DIR = "image"
-_DIGITS_RE = re.compile(r"^[0-9]{1,20}$")  # what image_ids accepts for cc_sbu_align
+# an id is exactly its canonical form: digits, no sign, no leading zero, nothing after
+# (fullmatch: "$" would accept "5\n"); 20 digits at most, as image_ids accepts
+_ID_RE = re.compile(r"0|[1-9][0-9]{0,19}")
 
 
 @register
@@ -83,8 +88,8 @@ class CcSbuAlignAdapter(Adapter):
 
     def read(self, f: InputFile, ctx: ReadContext) -> Iterator[Caption | Reject]:
         ids = OccurrenceIds()
-        items = iter_json_items(
-            f.path, "annotations.item", max_item_bytes=ctx.limits.max_record_bytes
+        items = iter_json_items(  # no array at annotations: the reader's InputDriftError
+            f.path, "annotations.item", max_item_bytes=ctx.limits.max_record_bytes, name=f.rel
         )
         for item in items:
             if not isinstance(item, JsonItem):
@@ -130,7 +135,7 @@ class CcSbuAlignAdapter(Adapter):
                 "record_invalid", f"image_id must be a string, got {type(image_id).__name__}"
             )
         text = str(image_id)
-        if not _DIGITS_RE.match(text):
+        if _ID_RE.fullmatch(text) is None:
             raise RecordError("image_id_malformed", f"image_id {text!r:.40} is not an integer")
         return global_image_id("cc_sbu_align", text), self.image_file(f"{IMAGE_DIR}/{text}.jpg")
 

@@ -90,7 +90,7 @@ from tio_data.adapters.base import (
 from tio_data.boxes import BoxError, check_box_renders, coco_xywh_to_xyxy
 from tio_data.errors import TioDataError
 from tio_data.image_ids import global_image_id
-from tio_data.json_documents import JsonItem, iter_json_items
+from tio_data.json_documents import BadJsonItem, JsonItem, iter_json_items
 from tio_data.readers import BadItem
 from tio_data.schema import Detection, ObjectAnn, Provenance, Reject
 from tio_data.text import TextError, clean_text
@@ -186,7 +186,7 @@ class CocoInstancesAdapter(Adapter):
         names: set[str] = set()
         counters: Counter[str] = Counter()
         for f in self.discover():
-            for item in iter_json_items(f.path, "categories.item"):
+            for item in iter_json_items(f.path, "categories.item", name=f.rel):
                 if isinstance(item, JsonItem) and isinstance(item.value, dict):
                     name = _category_name(item.value, counters)
                     if name is not None:
@@ -199,8 +199,14 @@ class CocoInstancesAdapter(Adapter):
         year = f.layout.removeprefix("coco")
         split = "train" if f.split == "train" else "val"
         table = _Annotations()
-        for item in iter_json_items(f.path, ARRAYS, max_item_bytes=ctx.limits.max_record_bytes):
-            if isinstance(item, BadItem):
+        limit = ctx.limits.max_record_bytes
+        for item in iter_json_items(f.path, ARRAYS, max_item_bytes=limit, name=f.rel):
+            if isinstance(item, BadJsonItem) and item.prefix == "images.item":
+                # that image entry's reject (its annotations then have no image: each is
+                # image_info_missing); its image still known when its id could be read
+                peek = partial(self._bad_entry_peek, item.value, split, year)
+                yield self.reject_bad(f, item, ctx, peek=peek)
+            elif isinstance(item, BadItem):  # an annotation or category, or the document
                 yield self.reject_bad(f, item)
                 table.damage = table.damage or f"{item.reason}: {item.detail}"
             else:
@@ -227,6 +233,12 @@ class CocoInstancesAdapter(Adapter):
             prov = Provenance(file=f.rel, row=table.ann_row[a])
             peek = partial(self._image_peek, image_id, image_relative_path(split, year, image_id))
             yield self.guarded(f, prov, image_id, partial(_raise, err), ctx, peek=peek)
+
+    def _bad_entry_peek(self, entry: Any, split: str, year: str) -> ImagePeek:
+        image_id = _int(entry.get("id")) if isinstance(entry, dict) else None
+        if image_id is None:
+            return ImagePeek()
+        return self._image_peek(image_id, image_relative_path(split, year, image_id))
 
     def _image_peek(self, image_id: int, rel: str) -> ImagePeek:
         return ImagePeek.of(lambda: global_image_id("coco", image_id), lambda: self.image_file(rel))

@@ -36,7 +36,9 @@ render only the subset they are named after.
 Reject reasons of this adapter: ``conversation_empty``, ``conversation_speaker_unknown`` (a
 ``from`` other than human/gpt), ``conversation_not_alternating``, ``conversation_unanswered``
 (ends with a human turn), ``utterance_empty`` (nothing left of a value once the marker is
-removed), ``image_missing`` (no file in any of the places above), ``image_id_inconsistent``,
+removed), ``text_has_image_marker`` (a text that still spells the marker once its markers are
+removed, e.g. ``<imag<image>e>``), ``image_missing`` (no file in any of the places above),
+``image_id_inconsistent``,
 ``duplicate_record``, ``record_invalid`` (not an object, a field missing or of the wrong
 type), and the shared ones (``image_id_malformed``, ``text_has_location_token``, image and
 path reasons, and ``file_unreadable`` / ``json_malformed`` for a document cut short).
@@ -45,6 +47,7 @@ path reasons, and ``file_unreadable`` / ``json_malformed`` for a document cut sh
 from __future__ import annotations
 
 import re
+import unicodedata
 from collections import Counter
 from collections.abc import Iterator
 from functools import partial
@@ -76,8 +79,9 @@ LLAVA_FILES = ("llava_instruct_150k", "conversation_58k", "complex_reasoning_77k
 TRAIN = "train"  # the only split of LLaVA and of cc_sbu_align
 IMAGE_MARKER = "<image>"
 # The marker with the line break after it, or before it, or bare (tried in that order at
-# each position, so "a\n<image>\nb" loses one break and keeps the words apart).
-_MARKER_RE = re.compile(r"<image>\n|\n<image>|<image>")
+# each position, so "a\n<image>\nb" loses one break and keeps the words apart), in any
+# case: TiO lower-cases the prompt, so "<IMAGE>" is the marker too.
+_MARKER_RE = re.compile(r"<image>\n|\n<image>|<image>", re.IGNORECASE)
 _COCO_STEM_RE = re.compile(r"^(?:COCO_[a-z]+\d{4}_)?(\d+)$")
 _SPEAKERS = {"human": "human", "gpt": "agent"}
 
@@ -94,13 +98,15 @@ def document_starts_with(path: Path, opener: bytes) -> bool | None:
 
 
 def without_image_marker(text: object, counters: Counter[str]) -> object:
-    """``text`` without LLaVA's ``<image>`` markers and the line break next to each (a
-    non-string is returned as is: :func:`clean_text` rejects it with its reason)."""
-    if not isinstance(text, str) or IMAGE_MARKER not in text:
+    """``text`` without LLaVA's ``<image>`` markers (in any case) and the line break next
+    to each, in one pass (a non-string is returned as is: :func:`clean_text` rejects it
+    with its reason). What one pass leaves (``<imag<image>e>``) is refused later, on the
+    cleaned text (:func:`_check_no_marker`)."""
+    if not isinstance(text, str) or IMAGE_MARKER not in (lower := text.lower()):
         return text
-    if text.startswith(IMAGE_MARKER + "\n"):
+    if lower.startswith(IMAGE_MARKER + "\n"):
         counters["llava/image_marker_before"] += 1
-    elif text.endswith("\n" + IMAGE_MARKER):
+    elif lower.endswith("\n" + IMAGE_MARKER):
         counters["llava/image_marker_after"] += 1
     else:
         counters["llava/image_marker_elsewhere"] += 1
@@ -147,7 +153,8 @@ class LlavaAdapter(Adapter):
     def read(self, f: InputFile, ctx: ReadContext) -> Iterator[Conversation | Reject]:
         ids = OccurrenceIds()
         subset = self.subset
-        for item in iter_json_items(f.path, "item", max_item_bytes=ctx.limits.max_record_bytes):
+        limit = ctx.limits.max_record_bytes
+        for item in iter_json_items(f.path, "item", max_item_bytes=limit, name=f.rel):
             if not isinstance(item, JsonItem):
                 if f.owns(item.row or 0):
                     yield self.reject_bad(f, item)
@@ -251,6 +258,7 @@ def _turns(conversations: Any, ctx: ReadContext) -> list[Utterance]:
             )
         value = without_image_marker(turn["value"], ctx.counters)
         text = clean_text(value, field=f"turn {i}", counters=ctx.counters)
+        _check_no_marker(text, i)
         if not text.strip():
             raise RecordError("utterance_empty", f"turn {i} is empty")
         turns.append(Utterance(speaker=_SPEAKERS[speaker], text=text))  # type: ignore[arg-type]
@@ -259,3 +267,20 @@ def _turns(conversations: Any, ctx: ReadContext) -> list[Utterance]:
             "conversation_unanswered", "the conversation ends with a human turn, unanswered"
         )
     return turns
+
+
+def _check_no_marker(text: str, turn: int) -> None:
+    """No marker may reach a prompt: a cleaned text that still spells ``<image>`` as TiO
+    will see it (lower-cased; for non-ASCII text also in NFKC form, as the location-token
+    check) once its markers were removed is refused, ``text_has_image_marker``. A second
+    removal pass would not do: markers nested n deep need n passes (``<imag<image>e>``),
+    and control characters that :func:`clean_text` removes can assemble one
+    (``<ima\\x00ge>``); no real LLaVA text is either."""
+    forms = [text.lower()]
+    if not text.isascii():
+        forms.append(unicodedata.normalize("NFKC", text).lower())
+    if any(IMAGE_MARKER in form for form in forms):
+        raise RecordError(
+            "text_has_image_marker",
+            f"turn {turn} still spells the image marker once its markers are removed",
+        )

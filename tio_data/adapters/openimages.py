@@ -202,7 +202,7 @@ def read_image_ids(path: Path) -> frozenset[str]:
 
 
 def _json_entries(path: Path) -> Iterator[tuple[int, object]]:
-    for item in iter_json_items(path, "item"):
+    for item in iter_json_items(path, "item", name=path.name):
         if isinstance(item, BadItem):
             raise OpenImagesSetupError(f"image_ids {path}: {item.reason}: {item.detail}")
         yield item.index, item.value

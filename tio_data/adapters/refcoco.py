@@ -86,7 +86,7 @@ from tio_data.boxes import (
 )
 from tio_data.errors import TioDataError
 from tio_data.image_ids import global_image_id
-from tio_data.json_documents import iter_json_items
+from tio_data.json_documents import BadJsonItem, iter_json_items
 from tio_data.readers import BadItem
 from tio_data.safe_io import open_regular
 from tio_data.schema import Provenance, ReferringExpression, Reject
@@ -275,7 +275,13 @@ def read_coco_tables(
         "categories": (tables.categories, None),
     }
     for array, (table, keep) in wanted.items():
-        for item in iter_json_items(path, f"{array}.item", max_item_bytes=max_item_bytes):
+        items = iter_json_items(
+            path, f"{array}.item", max_item_bytes=max_item_bytes, name=INSTANCES
+        )
+        for item in items:
+            if isinstance(item, BadJsonItem) and _not_needed(item.value, keep):
+                counters[f"instances/{array}_bad_unused"] += 1  # an entry no ref points at
+                continue
             if isinstance(item, BadItem):
                 tables.damage = tables.damage or (
                     f"{INSTANCES} could not be read whole ({item.reason} while reading its "
@@ -295,6 +301,13 @@ def read_coco_tables(
             else:
                 table[key] = {k: value[k] for k in _KEPT[array] if k in value}
     return tables
+
+
+def _not_needed(value: object, keep: set[int] | None) -> bool:
+    """Whether a bad item of instances.json is an entry that no ref needs (its id could be
+    read and is not one of ``keep``): then its damage does not matter."""
+    key = value.get("id") if isinstance(value, dict) else None
+    return keep is not None and _is_int(key) and key not in keep
 
 
 def _is_int(value: object) -> bool:

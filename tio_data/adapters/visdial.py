@@ -82,7 +82,7 @@ from tio_data.adapters.base import (
 )
 from tio_data.errors import InputDriftError, TioDataError
 from tio_data.image_ids import global_image_id
-from tio_data.json_documents import JsonItem, iter_json_items
+from tio_data.json_documents import BadJsonItem, JsonItem, iter_json_items
 from tio_data.readers import BadItem
 from tio_data.schema import DialogRound, Provenance, Reject, VisualDialog
 from tio_data.text import clean_text, safe_detail
@@ -109,6 +109,14 @@ class _Texts:
     questions: list[Any]
     answers: list[Any]
     problem: str | None
+
+
+@dataclass(frozen=True)
+class _Unreadable:
+    """An item of a question or answer list that could not be read (its reject reason)."""
+
+    reason: str
+    detail: str
 
 
 @register
@@ -165,15 +173,16 @@ class VisDialAdapter(Adapter):
         texts = self._texts(f, ctx)
         read = 0
         items = iter_json_items(
-            f.path, "data.dialogs.item", max_item_bytes=ctx.limits.max_record_bytes
+            f.path, "data.dialogs.item", max_item_bytes=ctx.limits.max_record_bytes, name=f.rel
         )
         for item in items:
             read += 1
             index = item.row if isinstance(item, BadItem) else item.index
             if not f.owns(index or 0):
                 continue
-            if isinstance(item, BadItem):
-                yield self.reject_bad(f, item)
+            if isinstance(item, BadJsonItem):
+                peek = partial(self._image_peek, item.value, f.split)
+                yield self.reject_bad(f, item, ctx, peek=peek)
                 continue
             prov = Provenance(file=f.rel, row=item.index)
             dialog = item.value
@@ -185,10 +194,10 @@ class VisDialAdapter(Adapter):
                 ctx,
                 peek=partial(self._image_peek, dialog, f.split),
             )
-        if read == 0:
+        if read == 0:  # no array at data.dialogs is the reader's InputDriftError
             raise InputDriftError(
-                f"{f.rel}: the document has no dialogs at data.dialogs: it is not a VisDial "
-                "1.0 dialog file"
+                f"{f.rel}: the document's data.dialogs is empty: it is not a VisDial 1.0 "
+                "dialog file"
             )
 
     # ----------------------------------------------------------------- file level
@@ -227,9 +236,12 @@ class VisDialAdapter(Adapter):
         problem = None
         for prefix in ("data.questions.item", "data.answers.item"):
             values: list[Any] = []
-            for item in iter_json_items(f.path, prefix, max_item_bytes=limit):
+            for item in iter_json_items(f.path, prefix, max_item_bytes=limit, name=f.rel):
                 if isinstance(item, JsonItem):
                     values.append(item.value)
+                elif isinstance(item, BadJsonItem) and item.prefix is not None:
+                    # one bad string: the dialogs that use it are rejected, not the file
+                    values.append(_Unreadable(item.reason, item.detail))
                 elif problem is None:
                     problem = f"{item.reason}: {item.detail}"
             lists.append(values)
@@ -321,6 +333,9 @@ def _lookup(values: Sequence[Any], value: object, what: str, n: int) -> Any:
             "record_invalid",
             f"round {n}: {what} index {i} is out of range: the file has {len(values)} {what}s",
         )
+    if isinstance(values[i], _Unreadable):
+        bad = values[i]
+        raise RecordError(bad.reason, f"round {n}: {what} {i} of the file: {bad.detail}")
     return values[i]
 
 
