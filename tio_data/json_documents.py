@@ -53,14 +53,37 @@ _MAX_KEY_BYTES = 4096  # a longer key is kept to its end unread: it matches no p
 
 _WS = re.compile(rb"[ \t\n\r]*+")
 # inside a container: everything but brackets, complete strings included (a string cut by
-# the end of the buffer stops the match at its quote)
-_SKIP = re.compile(rb'(?:[^"\[\]{}]++|"(?:[^"\\]++|\\.)*+")*+', re.DOTALL)
+# the end of the buffer stops the match at its quote); _SKIP_FLAT also takes containers
+# without a container inside whole (a conversation's turns, a polygon), so that Python
+# only sees the brackets of nested ones
+_STR = rb'"(?:[^"\\]++|\\.)*+"'
+_FLAT = rb'(?:[^"\[\]{}]++|' + _STR + rb")*+"
+_SKIP = re.compile(_FLAT, re.DOTALL)
+_SKIP_FLAT = re.compile(
+    rb"(?:[^\"\[\]{}]++|" + _STR + rb"|\{" + _FLAT + rb"\}|\[" + _FLAT + rb"\])*+", re.DOTALL
+)
 _STRING_BODY = re.compile(rb'(?:[^"\\]++|\\.)*+', re.DOTALL)
+# a whole item nested at most 3 deep, with what follows it up to its comma (or up to the
+# array's end, not taken): what :meth:`_Splitter._run` takes in one regex call
+_L1 = rb"\{" + _FLAT + rb"\}|\[" + _FLAT + rb"\]"
+_C1 = rb'(?:[^"\[\]{}]++|' + _STR + rb"|" + _L1 + rb")*+"
+_L2 = rb"\{" + _C1 + rb"\}|\[" + _C1 + rb"\]"
+_C2 = rb'(?:[^"\[\]{}]++|' + _STR + rb"|" + _L2 + rb")*+"
+_L3 = rb"\{" + _C2 + rb"\}|\[" + _C2 + rb"\]"
+_ITEM = re.compile(
+    rb"(" + _L3 + rb"|" + _STR + rb'|[^ \t\n\r,:\[\]{}"]++)[ \t\n\r]*+(?:(,)[ \t\n\r]*+|(?=\]))',
+    re.DOTALL,
+)
 _BARE = re.compile(rb'[^ \t\n\r,:\[\]{}"]*+')  # a number or a literal
 _SCALAR = re.compile(rb"-?(?:0|[1-9][0-9]*)(?:\.[0-9]+)?(?:[eE][-+]?[0-9]+)?|true|false|null")
-# what may hold a number out of range (19+ digits, a 3-digit exponent) or a surrogate
-# escape: only then is an item parsed again with checks (false positives only cost time)
-_SUSPECT = re.compile(rb"[0-9]{19}|[eE][-+]?[0-9]{3}|\\u[dD][89a-fA-F]")
+# What may hold a number out of range (19+ digits, a 3-digit exponent: found in the item's
+# bytes mapped to "0", "e", "+", "-" and " ", as bytes.find is 10x faster than a regex
+# search here) or a surrogate escape: only such an item is checked further (a false
+# positive only costs time).
+_NUMERIC = bytes.maketrans(b"0123456789eE", b"0000000000ee")
+_NUMERIC = bytes(c if c in b"0e" else 0x20 for c in _NUMERIC)  # and "+", "-" deleted
+_NINETEEN_DIGITS = b"0" * 19
+_SURROGATE_ESCAPE = re.compile(rb"\\u[dD][89a-fA-F]")
 _INT64 = (-(1 << 63), 1 << 63)
 _KINDS = {ord("{"): "an object", ord('"'): "a string", ord("t"): "a boolean"}
 _KINDS |= {ord("f"): "a boolean", ord("n"): "null"}
@@ -157,7 +180,7 @@ def _where(count: int, prefix: str) -> str:
 # --------------------------------------------------------------------------- one item
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class _Span:
     prefix: str
     data: bytes | None  # None: over the size limit, not kept
@@ -189,6 +212,10 @@ def _finite(text: str) -> float:
     return value
 
 
+_PLAIN = json.JSONDecoder(parse_constant=_no_constant)
+_CHECKED = json.JSONDecoder(parse_int=_int64, parse_float=_finite, parse_constant=_no_constant)
+
+
 def _parsed(span: _Span, index: int) -> JsonItem | BadJsonItem:
     """One item's value, or its reject (the reasons in the module docstring)."""
 
@@ -204,17 +231,17 @@ def _parsed(span: _Span, index: int) -> JsonItem | BadJsonItem:
         text = span.data.decode("utf-8")
     except UnicodeDecodeError as exc:  # the detail must not carry the file's bytes
         return bad("utf8_invalid", f"not UTF-8 at byte {exc.start} of the item")
-    suspect = _SUSPECT.search(span.data) is not None
-    checks: dict[str, Any] = {"parse_int": _int64, "parse_float": _finite} if suspect else {}
+    numbers = span.data.translate(_NUMERIC, b"+-")
+    checked = _NINETEEN_DIGITS in numbers or b"e000" in numbers
     try:
-        value = json.loads(text, parse_constant=_no_constant, **checks)
+        value = (_CHECKED if checked else _PLAIN).decode(text)
     except _Refused as exc:
-        return bad(exc.reason, str(exc), _lenient(text) if checks else None)
+        return bad(exc.reason, str(exc), _lenient(text) if checked else None)
     except RecursionError:
         return bad("json_malformed", "not JSON: nested too deeply to parse")
     except ValueError as exc:  # JSONDecodeError: a position only
         return bad("json_malformed", f"not JSON: {exc}")
-    if suspect:
+    if _SURROGATE_ESCAPE.search(span.data) is not None:
         try:
             json.dumps(value, ensure_ascii=False).encode("utf-8")
         except UnicodeEncodeError:
@@ -319,15 +346,17 @@ class _Buffer:
         too_deep = depth > MAX_DEPTH
         pos += 1
         while True:
-            pos = self.base + _SKIP.match(self.data, pos - self.base).end()
-            if pos == self.end:
+            skip = _SKIP_FLAT if depth + len(stack) + extra < MAX_DEPTH else _SKIP
+            data, base = self.data, self.base
+            pos = base + skip.match(data, pos - base).end()
+            if pos == base + len(data):
                 if not self.more(pos):
                     if too_deep:  # what the item is, whatever follows
                         deep = f"nested deeper than {MAX_DEPTH} levels"
                         raise _Broken(deep, reason="json_malformed")
                     raise _Broken(cut=True)
                 continue
-            c = self.data[pos - self.base]
+            c = data[pos - base]
             if c == 0x22:  # a string cut by the end of the buffer
                 pos = self.string_end(pos + 1)
                 continue
@@ -415,6 +444,14 @@ class _Splitter:
                     if c == 0x5D and frame.first:  # an empty array
                         pos, done = self._close(frames, pos)
                         continue
+                    if path in self.wanted:
+                        end, closing = yield from self._run(path, pos)
+                        if end > pos:
+                            frame.first, pos = False, end
+                            if closing:
+                                frame.state = "next"
+                            pos = buf.byte(pos)
+                            continue
                 pos, opened = yield from self._value(path, pos, len(frames) + 1)
                 if opened is not None:
                     frames.append(_Frame(c, path, "key" if c == 0x7B else "value"))
@@ -444,6 +481,25 @@ class _Splitter:
                 else:
                     raise _Broken("a comma is missing")
             pos = buf.byte(pos)
+
+    def _run(self, path: tuple[str, ...], pos: int) -> Generator[_Span, None, tuple[int, bool]]:
+        """The fast path: the items from ``pos`` on that :data:`_ITEM` takes whole within
+        the buffer, each with its comma; returns (where it stopped, whether at the array's
+        end). Anything else (an item cut by the buffer's end, deeper, broken) is left to
+        the general walk."""
+        buf, prefix, limit = self.buf, self.wanted[path], self.limit
+        data, base = buf.data, buf.base
+        at = pos - base
+        match = _ITEM.match
+        while (m := match(data, at)) is not None:  # the buffer is not read on meanwhile
+            start, end = m.span(1)
+            size = end - start
+            at = m.end()
+            kept = bytes(data[start:end]) if size <= limit else None
+            yield _Span(prefix, kept, size, False, limit)
+            if m.start(2) < 0:  # no comma: the array's end
+                return base + at, True
+        return base + at, False
 
     def _close(self, frames: list[_Frame], pos: int) -> tuple[int | None, bool]:
         """Close the innermost container at ``pos``: (next token's offset, root done)."""
