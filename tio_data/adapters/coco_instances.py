@@ -47,7 +47,10 @@ Decisions:
   (``label_unknown``).
 * A document that cannot be read to its end, or whose annotations could not all be read
   (an annotation over ``limits.max_record_bytes``), rejects every image of the file as
-  ``file_unreadable`` for the same reason (besides the bad item's own reject).
+  ``file_unreadable`` for the same reason (besides the bad item's own reject). A bad entry
+  of ``images`` (``width: 1e400``, a lone surrogate, over the size limit) is that entry's
+  reject only (its image still named when its id can be read); its annotations then
+  belong to no image entry (``image_info_missing``).
 
 Accounting: every entry of ``images`` is a record or a reject (at ``row`` = its index in
 ``images``), and so is every annotation that belongs to no image entry (at ``row`` = its
