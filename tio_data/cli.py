@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal, TypeVar
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from tio_data import __version__
@@ -41,11 +42,24 @@ err_console = Console(stderr=True, soft_wrap=True)
 T = TypeVar("T")
 
 
+def plain(value: object) -> str:
+    """``value`` as text that rich prints as it is: a path or a value holding ``[/]`` or
+    ``[bold]`` is shown, never rendered as markup (nor does it break the line's markup)."""
+    return escape(str(value))
+
+
+def print_error(message: object) -> None:
+    """The one place an ``error:`` line is printed: the message as plain text (an error
+    names paths and values from the data; the Ray hint ``pip install 'tio-data[ray]'``
+    keeps its ``[ray]``)."""
+    err_console.print(f"[bold red]error:[/] {plain(message)}", highlight=False)
+
+
 def _run(fn: Callable[[], T]) -> T:
     try:
         return fn()
     except (TioDataError, FileExistsError) as exc:
-        err_console.print(f"[bold red]error:[/] {exc}", highlight=False)
+        print_error(exc)
         raise typer.Exit(2) from None
 
 
@@ -56,7 +70,7 @@ def _recipe_path(value: Path) -> Path:
     try:
         return resolve_recipe_path(value)
     except RecipeError as exc:  # one line, like every other error
-        err_console.print(f"[bold red]error:[/] {exc}", highlight=False)
+        print_error(exc)
         raise typer.Exit(2) from None
 
 
@@ -81,7 +95,7 @@ def default_workers() -> int:
 
 def _executor_kind(name: str) -> Literal["local", "ray"]:
     if name not in ("local", "ray"):
-        err_console.print(f"[bold red]error:[/] unknown executor {name!r}; known: local, ray")
+        print_error(f"unknown executor {name!r}; known: local, ray")
         raise typer.Exit(2)
     return "local" if name == "local" else "ray"
 
@@ -193,19 +207,19 @@ def build(
         )
         return
     if staging is not None or keep_staging or storage_options is not None:
-        err_console.print(
-            "[bold red]error:[/] --staging, --keep-staging and --storage-options are for an "
+        print_error(
+            "--staging, --keep-staging and --storage-options are for an "
             f"object store --out (s3://...), not the folder {out}"
         )
         raise typer.Exit(2)
     result = _run(lambda: run_build(recipe, sources, folder, **options))
     if result.skipped:
-        console.print(f"{out} already holds this build; nothing to do.")
+        console.print(f"{plain(out)} already holds this build; nothing to do.")
     print_summary(result.manifest)
     elapsed = time.monotonic() - start
     samples = result.manifest["samples"]
     console.print(
-        f"{samples} samples in {len(result.manifest['shards'])} shards → {out} "
+        f"{samples} samples in {len(result.manifest['shards'])} shards → {plain(out)} "
         f"({elapsed:.1f} s, {samples / max(elapsed, 1e-9):.0f} samples/s)"
     )
 
@@ -232,18 +246,18 @@ def _build_to_url(
         )
     )
     if result.skipped:
-        console.print(f"{url} already holds this build; nothing to do.")
+        console.print(f"{plain(url)} already holds this build; nothing to do.")
     print_summary(result.manifest)
     elapsed = time.monotonic() - start
     samples = result.manifest["samples"]
     console.print(
-        f"{samples} samples in {len(result.manifest['shards'])} shards → {url} "
+        f"{samples} samples in {len(result.manifest['shards'])} shards → {plain(url)} "
         f"({elapsed:.1f} s, {samples / max(elapsed, 1e-9):.0f} samples/s); uploaded "
         f"{len(result.uploaded)} objects, {len(result.reused)} already there",
         highlight=False,
     )
     if result.staging_kept:
-        console.print(f"staging folder kept: {result.staging}", highlight=False)
+        console.print(f"staging folder kept: {plain(result.staging)}", highlight=False)
 
 
 @app.command()
@@ -308,7 +322,7 @@ def plan(
         return
     print_plan(report)
     where = (
-        f"scan and plan kept in {out}/.work: `tio-data build` with the same arguments "
+        f"scan and plan kept in {plain(out)}/.work: `tio-data build` with the same arguments "
         "resumes from them"
         if out is not None
         else "nothing kept (use --out to let a build reuse the scan)"
@@ -337,13 +351,15 @@ def validate(
 
     report = validate_build(out)
     if report.ok:
-        console.print(f"[green]valid:[/] {report.shards} shards, {report.samples} samples in {out}")
+        console.print(
+            f"[green]valid:[/] {report.shards} shards, {report.samples} samples in {plain(out)}"
+        )
         return
     for p in report.problems[:50]:
-        err_console.print(f"[red]✗[/] {p}", highlight=False)
+        err_console.print(f"[red]✗[/] {plain(p)}", highlight=False)
     if len(report.problems) > 50:
         err_console.print(f"... and {len(report.problems) - 50} more")
-    err_console.print(f"[bold red]invalid:[/] {len(report.problems)} problem(s) in {out}")
+    err_console.print(f"[bold red]invalid:[/] {len(report.problems)} problem(s) in {plain(out)}")
     raise typer.Exit(1)
 
 
@@ -385,7 +401,7 @@ def make_demo_sources(
             directory, scale, seed=seed, bad_records=bad_records, images=images, sources=source
         )
     )
-    console.print(f"wrote {summary.files} files ({summary.images} images) to {directory}")
+    console.print(f"wrote {summary.files} files ({summary.images} images) to {plain(directory)}")
     for name, n in sorted(summary.records.items()):
         console.print(f"  {name}: {n} records")
     if summary.planted_rejects:
@@ -402,7 +418,7 @@ def summary(out: Annotated[Path, typer.Argument(help="A build output folder.")])
 
     path = out / "manifest.json"
     if not path.exists():
-        err_console.print(f"[bold red]error:[/] no manifest.json in {out}")
+        print_error(f"no manifest.json in {out}")
         raise typer.Exit(2)
     print_summary(json.loads(path.read_text(encoding="utf-8")), mixing=True)
 
@@ -449,7 +465,7 @@ def demo(
     if out.exists():
         shutil.rmtree(out)
     made = _run(lambda: write_demo_sources(sources, scale))
-    console.print(f"demo sources: {made.files} files, {made.images} images in {sources}")
+    console.print(f"demo sources: {made.files} files, {made.images} images in {plain(sources)}")
     demo_recipe = directory / "recipe.yaml"
     base = _run(lambda: load_recipe(recipe))
     demo_recipe.write_text(
@@ -468,11 +484,11 @@ def demo(
     samples = result.manifest["samples"]
     console.print(
         f"built {samples} samples in {elapsed:.1f} s "
-        f"({samples / max(elapsed, 1e-9):.0f} samples/s) → {out}"
+        f"({samples / max(elapsed, 1e-9):.0f} samples/s) → {plain(out)}"
     )
     if not report.ok:
         for p in report.problems[:20]:
-            err_console.print(f"[red]✗[/] {p}", highlight=False)
+            err_console.print(f"[red]✗[/] {plain(p)}", highlight=False)
         raise typer.Exit(1)
     console.print(f"[green]valid:[/] {report.shards} shards, {report.samples} samples")
 
@@ -498,7 +514,7 @@ def schema_export(
         console.print("schemas are current")
         return
     for path in export_schemas(out):
-        console.print(f"wrote {path}")
+        console.print(f"wrote {plain(path)}")
 
 
 def print_summary(manifest: dict[str, Any], *, mixing: bool = False) -> None:
@@ -568,7 +584,20 @@ def print_summary(manifest: dict[str, Any], *, mixing: bool = False) -> None:
         f"training records removed: {removed}"
     )
     for split, info in manifest["splits"].items():
-        if info["shortfall"]:
+        if info["samples"] == 0:
+            err_console.print(
+                f"[bold yellow]warning:[/] split {split}: 0 samples, so no shard, shard list "
+                "or wids index: "
+                + (
+                    f"its entries drew none with round_total_to {info['round_total_to']} "
+                    "(tio-data summary shows the mixing)"
+                    if info["planned"] == 0
+                    else f"all {info['planned']} planned samples failed at write time "
+                    "(rejects.jsonl, stage write)"
+                ),
+                highlight=False,
+            )
+        elif info["shortfall"]:
             err_console.print(
                 f"[bold yellow]warning:[/] split {split}: {info['shortfall']} of "
                 f"{info['planned']} planned samples failed at write time, so its "
@@ -738,10 +767,10 @@ def inspect_build(
     from tio_data.inspect_report import write_contact_sheet, write_report
 
     if sheet is None and (task is not None or split is not None):
-        err_console.print("[bold red]error:[/] --task and --split are for --sheet")
+        print_error("--task and --split are for --sheet")
         raise typer.Exit(2)
     if sheet is not None and task is None:
-        err_console.print("[bold red]error:[/] --sheet needs --task (the task to show)")
+        print_error("--sheet needs --task (the task to show)")
         raise typer.Exit(2)
     if sheet is None or html is not None:
         r = _run(lambda: write_report(out, html, per_task=per_task))
@@ -755,7 +784,7 @@ def inspect_build(
         path, n = _run(
             lambda: write_contact_sheet(out, sheet, shown_task, split=split, per_task=per_task)
         )
-        console.print(f"wrote {path} ({n} {task} samples)", highlight=False)
+        console.print(f"wrote {plain(path)} ({n} {task} samples)", highlight=False)
 
 
 @app.command("export")

@@ -395,6 +395,8 @@ def _counts_section(manifest: dict[str, Any]) -> str:
 
 def _loading_section(manifest: dict[str, Any]) -> str:
     splits = split_shard_names(manifest)
+    if not splits:  # every planned sample failed at write time: nothing to load
+        return "## Loading\n\nThis build has no shard: every split has 0 samples.\n"
     split = manifest["recipe"]["resolved"].get("train_split", "train")
     if split not in splits:
         split = next(iter(splits))

@@ -125,6 +125,21 @@ def expand_groups(items: Iterable[dict[str, Any]]) -> Iterator[dict[str, Any]]:
             yield item
 
 
+def missing_split_text(out: str | Path, split: str) -> str:
+    """Why a build folder has no shard of ``split``, for the loaders' errors: a split its
+    manifest lists with 0 samples (a build may end with an empty evaluation split), a
+    split it does not have, or no manifest at all."""
+    manifest = Path(out) / "manifest.json"
+    try:
+        splits = json.loads(manifest.read_text(encoding="utf-8"))["splits"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return f"{out}: no shard of split {split!r} (and no readable manifest.json)"
+    if isinstance(splits, dict) and split in splits:
+        return f"{out}: split {split!r} has 0 samples in this build (no shard, no index)"
+    known = ", ".join(sorted(splits)) if isinstance(splits, dict) else "?"
+    return f"{out}: the build has no split {split!r} (it has: {known})"
+
+
 def split_shards(out: str | Path, split: str) -> list[str]:
     """The shard files of ``split`` in a build folder, in index order: those its
     ``manifest.json`` lists, or, without a manifest (a folder of copied shards), the
@@ -137,7 +152,7 @@ def split_shards(out: str | Path, split: str) -> list[str]:
     else:
         names = sorted(p.name for p in out.glob(f"{split}-[0-9][0-9][0-9][0-9][0-9][0-9].tar"))
     if not names:
-        raise FileNotFoundError(f"{out}: no shard of split {split!r}")
+        raise FileNotFoundError(missing_split_text(out, split))
     return [str(out / n) for n in names]
 
 

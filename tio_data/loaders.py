@@ -43,7 +43,7 @@ from PIL import Image
 
 from tio_data.boxes import BoxTuple, scale_box
 from tio_data.dataset_card import wids_index_name
-from tio_data.grouped import sample_pipeline
+from tio_data.grouped import missing_split_text, sample_pipeline
 
 TIO_INPUT_SIZE = (512, 512)  # (width, height) of TiO's image input, pixels
 
@@ -307,6 +307,8 @@ def wids_dataset(out: str | Path, split: str, *, resize: Size = None) -> Any:
 
     index = Path(out) / wids_index_name(split)
     if not index.is_file():
+        if (Path(out) / "manifest.json").is_file():
+            raise FileNotFoundError(f"{index}: no wids index: {missing_split_text(out, split)}")
         raise FileNotFoundError(f"{index}: no wids index (is {out} a finished build?)")
     return wids.ShardListDataset(
         str(index),

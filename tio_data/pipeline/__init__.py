@@ -25,7 +25,13 @@ from tio_data.pipeline.outdir import (
     prepare_out,
     remove_work,
 )
-from tio_data.pipeline.plan import analyse, make_plan, shards_of
+from tio_data.pipeline.plan import (
+    EmptyTrainingSplitError,
+    analyse,
+    check_training_split,
+    make_plan,
+    shards_of,
+)
 from tio_data.pipeline.scan import run_scan_task
 from tio_data.pipeline.stages import PlanSummary
 from tio_data.pipeline.write import run_write_task
@@ -141,6 +147,12 @@ def run_build(
             return BuildResult(read_json(wd.manifest), skipped=True)
         with executor_session(spec):  # one pool (or Ray cluster) for every stage
             summary = scan_and_plan(ctx, executor=spec, progress=progress)
+            try:
+                check_training_split(ctx, summary)
+            except EmptyTrainingSplitError:
+                # a recipe to change, not a build to resume: OUT is left as it was
+                remove_work(wd)
+                raise
             release_memory()  # the plan's tables: the driver waits for the writers next
             run_tasks(
                 run_write_task,

@@ -20,6 +20,7 @@ from tio_data.manifest import Manifest
 from tio_data.paper import PAPER_TABLE, paper_key
 from tio_data.pipeline.context import BuildContext
 from tio_data.pipeline.image_stage import stage_summary
+from tio_data.pipeline.plan import EmptyTrainingSplitError
 from tio_data.pipeline.scan import first_task_of_its_file, scan_paths
 from tio_data.pipeline.stages import PlanSummary, ScanStats, ShardStats, read_stage
 from tio_data.schema import SCHEMA_VERSION
@@ -152,9 +153,15 @@ def finalize(ctx: BuildContext) -> dict[str, Any]:
         base = wd.write_base(sh.split, sh.index)
         reject_files.append(base.with_name(base.name + ".rejects.jsonl"))
 
+    train = ctx.recipe.train_split
+    if train in plan.splits and samples_by_split[train] == 0:
+        raise EmptyTrainingSplitError(
+            f"splits.{train}: every one of its {plan.splits[train].planned} planned samples "
+            "failed at write time (their images changed or broke after the scan), so there "
+            f"is nothing to train on; the reasons are in {wd.work}/write"
+        )
     evaluation_tmp = wd.plan_dir / "evaluation_images.json"
     evaluation = EvaluationSet.read(evaluation_tmp)
-    train = ctx.recipe.train_split
     leaks = find_leaks(
         [wd.shard_parquet(s.split, s.index) for s in shards if s.split == train], evaluation
     )
@@ -198,7 +205,6 @@ def finalize(ctx: BuildContext) -> dict[str, Any]:
             "counters": dict(sorted(counters[s].items())),
         }
 
-    reject_lines = _concatenate(reject_files, tmp_path(wd.rejects))
     by_reason: Counter[str] = Counter()
     for s in records:
         by_reason.update(records[s]["rejected_by_reason"])
@@ -258,7 +264,7 @@ def finalize(ctx: BuildContext) -> dict[str, Any]:
         "tokens": None if counter is None else token_stats.report(ctx.recipe.tokens, counter),
         "rejects": {
             "records": sum(r["rejected"] for r in records.values()),
-            "lines": reject_lines,
+            "lines": 0,  # set below, once the manifest is complete
             "by_reason": dict(sorted(by_reason.items())),
             "write_stage_samples": dict(sorted(write_rejects.items())),
         },
@@ -273,6 +279,8 @@ def finalize(ctx: BuildContext) -> dict[str, Any]:
     hub_files = write_hub_files(wd.out, manifest)
     manifest["files"] = sorted([*manifest["files"], *hub_files])
     manifest = Manifest.model_validate(manifest).model_dump(mode="json")
+    # rejects.jsonl's temporary only now: nothing that can fail above leaves one in OUT
+    manifest["rejects"]["lines"] = _concatenate(reject_files, tmp_path(wd.rejects))
     tmp_path(wd.rejects).replace(wd.rejects)
     write_json(wd.evaluation_images, read_json(evaluation_tmp))
     write_json(wd.manifest, manifest, indent=1)

@@ -34,6 +34,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from tio_data.errors import TioDataError
 from tio_data.files import atomic_write_text, tmp_path, write_json
 from tio_data.manifest import ExclusionCounts, MixingEntry
 from tio_data.pipeline.context import BuildContext, evaluation_split_names
@@ -596,6 +597,40 @@ def make_plan(ctx: BuildContext, analysis: Analysis | None = None) -> PlanSummar
     )
     write_stage(wd.plan_summary, summary)
     return summary
+
+
+class EmptyTrainingSplitError(TioDataError):
+    """The plan draws no training sample: a build would publish nothing to train on."""
+
+
+def check_training_split(ctx: BuildContext, summary: PlanSummary) -> None:
+    """Refuse a plan whose training split has no sample (:class:`EmptyTrainingSplitError`,
+    before any shard is written), saying why: the rounding took every sample
+    (``round_total_to`` above the samples drawn, common with a small source), or no
+    source has a usable training record (all rejected, excluded or refused). An empty
+    evaluation split is only a warning (see :func:`tio_data.cli.print_summary`): the
+    training shards are still what the build is for."""
+    train = ctx.recipe.train_split
+    info = summary.splits.get(train)
+    if info is None or info.planned > 0:
+        return
+    entries = [m for m in summary.mixing if m.split == train]
+    drawn = sum(m.n for m in entries)
+    if drawn > 0:
+        why = (
+            f"round_total_to {info.round_total_to} > {drawn} samples drawn (int(p * count) "
+            f"over its {len(entries)} entries), so rounding the total down leaves 0; set "
+            f"splits.{train}.round_total_to to at most {drawn} (e.g. 1)"
+        )
+    else:
+        left = {m.source: m.count for m in entries}
+        why = (
+            "no source of the split has a training record left after rejects, duplicates "
+            "and the exclusion of evaluation images ("
+            + ", ".join(f"{source}: {n}" for source, n in sorted(left.items()))
+            + "); tio-data plan lists the rejects by reason"
+        )
+    raise EmptyTrainingSplitError(f"splits.{train} plans 0 samples, nothing to train on: {why}")
 
 
 def shards_of(summary: PlanSummary) -> list[ShardPlan]:
