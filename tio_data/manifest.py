@@ -26,13 +26,20 @@ class RecipeInfo(_M):
 
 
 class InputInfo(_M):
+    """A file the build read: a records file (one entry per scan task: a big file is
+    several), or a side file such as RefCOCO's ``instances.json`` or OpenImages' class
+    list (one entry per source). Images are not listed: each record hashes its own."""
+
     source: str
     file: str = Field(description="relative to the sources root")
-    layout: str
-    split: str
+    layout: str = Field(description="a side file: the layout of the records it serves")
+    split: str | None = Field(description="null for a side file (read by every split's tasks)")
     bytes: int
     sha256: str | None = Field(description="null when the path is not a regular file")
-    read: int = Field(description="records read from this file (including rejects)")
+    read: int = Field(description="records read from this file (including rejects; 0: side)")
+    kind: Literal["records", "side"] = Field(
+        default="records", description="side: a file read beside a records file"
+    )
 
 
 class SourceRecords(_M):
@@ -173,7 +180,8 @@ class PaperTableRow(_M):
 class Manifest(_M):
     tool: ToolInfo
     fingerprint: dict[str, str] = Field(
-        description="recipe, exclusion list, tool and schema hashes: what a rerun must match"
+        description="recipe, exclusion list, tool and schema hashes: what a rerun must match; "
+        "and inputs_sha256, the digest of inputs (every file read, with its sha256)"
     )
     schema_version: str
     recipe: RecipeInfo

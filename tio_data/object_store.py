@@ -62,6 +62,7 @@ from urllib.parse import unquote
 
 from tio_data.files import dumps, read_json, sha256_file
 from tio_data.pipeline import BuildError, BuildResult, prepare_context, run_build
+from tio_data.pipeline.context import same_configuration
 from tio_data.pipeline.workdir import WorkDir
 
 LOCK = ".tio-data.lock"
@@ -592,7 +593,7 @@ def check_destination(
             raise BuildError(f"{what} {url}: {why}")
         return "empty_first"
     if contents.manifest is not None:
-        if contents.manifest.get("fingerprint") != fingerprint:
+        if not same_configuration(contents.manifest.get("fingerprint"), fingerprint):
             raise BuildError(
                 f"{url} holds a finished build of another recipe, exclusion list or version; "
                 "use another --out or --overwrite"
@@ -758,7 +759,8 @@ def build_to_url(
             kept = _remove_staging(own_root, build_dir, keep=keep)
             return PublishResult(contents.manifest, True, (), (), build_dir, kept)
         staged = _staged_fingerprint(build_dir)
-        if staged is not None and staged != fingerprint and own_root is None and not overwrite:
+        other = staged is not None and not same_configuration(staged, fingerprint)
+        if other and own_root is None and not overwrite:
             raise BuildError(
                 f"--staging {build_dir} holds a build of another recipe, exclusion list or "
                 "version; use another --staging or --overwrite"
@@ -776,7 +778,7 @@ def build_to_url(
             seed=seed,
             exclude_images=exclude_images,
             keep_work=keep_work,
-            overwrite=overwrite or (staged is not None and staged != fingerprint),
+            overwrite=overwrite or other,
             progress=progress,
             tokenizer=tokenizer,
         )

@@ -35,6 +35,7 @@ from tio_data.safe_io import FileTooLargeError, NotRegularFileError, read_regula
 from tio_data.tokens import TokensSpec
 
 MIB = 1 << 20
+GIB = 1 << 30
 
 P_MAX = 100.0
 """The largest ``p`` of a task entry. ``p`` above 1 repeats a source's records (the plan
@@ -188,6 +189,14 @@ class LimitsSpec(_Strict):
         ge=1,
         description="a JSON line or parquet row larger than this is "
         "rejected (record_too_large) without being parsed",
+    )
+    max_input_bytes: int = Field(
+        default=8 * GIB,
+        ge=1,
+        description="an input file (records or side file, e.g. instances.json) larger than "
+        "this stops the build before it is read or hashed: TiO's biggest, OpenImages' train "
+        "box CSV, is about 2.3 GB; a bigger one is most likely a preallocated or corrupt "
+        "download",
     )
     max_image_bytes: int = Field(
         default=64 * MIB,

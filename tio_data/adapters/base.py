@@ -293,6 +293,14 @@ class Adapter(ABC):
         boxable classes), or None when the source has none."""
         return None
 
+    def side_files(self, f: InputFile) -> tuple[Path, ...]:
+        """The files besides ``f.path`` that reading ``f`` opens (RefCOCO's
+        ``instances.json``, OpenImages' class list), images aside (each record hashes its
+        own). They are inputs of the build like ``f`` itself: size-checked before the scan,
+        hashed, listed in the manifest's ``inputs`` and covered by its fingerprint, so an
+        adapter that reads another file must name it here. Default: none."""
+        return ()
+
     @abstractmethod
     def discover(self) -> list[InputFile]:
         """The input files, sorted; raises :class:`SourceNotFoundError` if there are none."""

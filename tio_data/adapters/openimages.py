@@ -413,15 +413,26 @@ class OpenImagesAdapter(Adapter):
     def vocabulary(self) -> tuple[str, ...]:
         return self.class_list().vocabulary()
 
+    def side_files(self, f: InputFile) -> tuple[Path, ...]:
+        """Every box file is read with the class list, and the ``image_ids`` list if set."""
+        found = tuple(self.root / n for n in CLASS_LISTS if (self.root / n).exists())
+        ids = self.image_ids_path()
+        return found if ids is None else (*found, ids)
+
+    def image_ids_path(self) -> Path | None:
+        """The file the ``image_ids`` option names (relative: to the sources root)."""
+        value = self.options["image_ids"]
+        if not isinstance(value, str):
+            return None
+        path = Path(value)
+        return path if path.is_absolute() else self.sources_root / path
+
     def wanted_ids(self) -> frozenset[str] | None:
         """The ``image_ids`` option's ids, or None when every image is read."""
         if not self._wanted_read:
-            value = self.options["image_ids"]
-            if value is not None:
-                path = Path(value)
-                self._wanted = read_image_ids(
-                    path if path.is_absolute() else self.sources_root / path
-                )
+            path = self.image_ids_path()
+            if path is not None:
+                self._wanted = read_image_ids(path)
             self._wanted_read = True
         return self._wanted
 

@@ -374,6 +374,10 @@ class RefCocoAdapter(Adapter):
             return [InputFile(TRAIN, path, rel, UNREADABLE)]  # read() gives its reject
         return [InputFile(split, path, rel, REFER) for split in plan.splits]
 
+    def side_files(self, f: InputFile) -> tuple[Path, ...]:
+        """The refer layout's refs are read with the ``instances.json`` beside them."""
+        return (self.root / INSTANCES,) if f.layout == REFER else ()
+
     def read(self, f: InputFile, ctx: ReadContext) -> Iterator[ReferringExpression | Reject]:
         if f.layout == HUB:
             yield from self._read_hub(f, ctx)

@@ -4,6 +4,8 @@ workers receive the same object and run the same per-task functions."""
 from __future__ import annotations
 
 import hashlib
+import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -11,11 +13,63 @@ from typing import Literal
 from tio_data import __version__
 from tio_data.adapters import get_adapter
 from tio_data.adapters.base import Adapter, InputFile
+from tio_data.errors import TioDataError
 from tio_data.pipeline.workdir import WorkDir
 from tio_data.prompts import get_task
-from tio_data.recipe import Recipe, RecipeError
+from tio_data.recipe import LimitsSpec, Recipe, RecipeError
 from tio_data.schema import SCHEMA_VERSION
 from tio_data.tokens import TokenCounter, folder_sha256
+
+# The manifest's fingerprint adds this digest of its ``inputs`` (every file read, with its
+# sha256) to :meth:`BuildContext.fingerprint`, which is known before the scan.
+INPUTS_KEY = "inputs_sha256"
+
+
+class InputTooLargeError(TioDataError):
+    """An input file is larger than ``limits.max_input_bytes``: the build stops before
+    reading or hashing it (one ``error:``), as for a missing file."""
+
+
+def shown_path(sources_root: Path, path: Path) -> str:
+    """An input's name in the manifest: relative to the sources root when under it."""
+    try:
+        return path.relative_to(sources_root).as_posix()
+    except ValueError:
+        return str(path)
+
+
+def check_input_size(path: Path, shown: str, limits: LimitsSpec) -> None:
+    """:class:`InputTooLargeError` when ``path`` is over ``limits.max_input_bytes``, from its
+    size alone (a stat: bounded time, even for a sparse 1 TB file). A missing or special
+    file passes: its reader rejects it."""
+    try:
+        size = os.stat(path).st_size
+    except OSError:
+        return
+    if size > limits.max_input_bytes:
+        raise InputTooLargeError(
+            f"{shown}: {size:,} bytes, more than limits.max_input_bytes "
+            f"({limits.max_input_bytes:,}); TiO's biggest input file (OpenImages' train box "
+            "CSV) is about 2.3 GB, so this is most likely a preallocated or corrupt download "
+            "(nothing was read); raise limits.max_input_bytes in the recipe if the file is right"
+        )
+
+
+def same_configuration(recorded: object, fingerprint: dict[str, str]) -> bool:
+    """Whether a recorded fingerprint (a manifest's, which adds :data:`INPUTS_KEY`, or one
+    written before the scan) is of the build ``fingerprint`` describes: same recipe,
+    exclusion list, tool and options. The inputs digest is not compared: it is only known
+    after the scan (a finished build is reused as it is, see README "Resuming")."""
+    if not isinstance(recorded, dict):
+        return False
+    return {k: v for k, v in recorded.items() if k != INPUTS_KEY} == fingerprint
+
+
+def inputs_digest(inputs: list[dict]) -> str:
+    """sha256 of the manifest's ``inputs`` (canonical JSON): any file's bytes changing
+    changes it, and so the manifest's fingerprint."""
+    text = json.dumps(inputs, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 @dataclass(frozen=True)
@@ -93,6 +147,9 @@ def resolve_context(
             splits.setdefault(source, set()).add(f.split)
     check_split_names(recipe, splits)
     check_task_kinds(recipe, adapters)
+    for t in tasks:  # size limits first: nothing is read or hashed beyond them
+        for path in (t.file.path, *adapters[t.source].side_files(t.file)):
+            check_input_size(path, shown_path(sources_root, path), recipe.limits)
     return BuildContext(
         recipe, sources_root, out, tuple(user_exclude_ids), tuple(tasks), image_check, tokenizer
     )

@@ -18,7 +18,7 @@ from tio_data.files import read_json, sha256_file, tmp_path, write_json
 from tio_data.leakage import EvaluationSet, find_leaks
 from tio_data.manifest import Manifest
 from tio_data.paper import PAPER_TABLE, paper_key
-from tio_data.pipeline.context import BuildContext
+from tio_data.pipeline.context import INPUTS_KEY, BuildContext, inputs_digest
 from tio_data.pipeline.image_stage import stage_summary
 from tio_data.pipeline.plan import EmptyTrainingSplitError
 from tio_data.pipeline.scan import first_task_of_its_file, scan_paths
@@ -98,6 +98,7 @@ def finalize(ctx: BuildContext) -> dict[str, Any]:
 
     # ---- inputs and read-stage rejects, in scan order
     inputs: list[dict[str, Any]] = []
+    side_files: dict[tuple[str, str], dict[str, Any]] = {}  # (source, file) -> its entry
     reject_files: list[Path] = []  # concatenated, in this order, into rejects.jsonl
     read: Counter[str] = Counter()
     rejected: dict[str, Counter[str]] = defaultdict(Counter)
@@ -108,14 +109,28 @@ def finalize(ctx: BuildContext) -> dict[str, Any]:
         entry = st.model_dump(
             include={"source", "file", "layout", "split", "bytes", "sha256", "read"}
         )
+        entry["kind"] = "records"
         first = first_task_of_its_file(ctx, i)
         if first != i:  # one file, several tasks: the first one hashed it
             entry["sha256"] = inputs[first]["sha256"]
         inputs.append(entry)
+        for side in st.side_files:  # listed once per source, with the hash its first task made
+            known = side_files.setdefault((task.source, side.file), {
+                "source": task.source,
+                "file": side.file,
+                "layout": task.file.layout,
+                "split": None,
+                "bytes": side.bytes,
+                "sha256": side.sha256,
+                "read": 0,
+                "kind": "side",
+            })
+            known["sha256"] = known["sha256"] or side.sha256
         read[task.source] += st.read
         rejected[task.source].update(st.rejected)
         counters[task.source].update(st.counters)
         reject_files.append(rejects_path)
+    inputs += side_files.values()
     reject_files.append(wd.plan_rejects)
     for s, acc in plan.accounting.items():
         if acc.duplicates:
@@ -241,7 +256,7 @@ def finalize(ctx: BuildContext) -> dict[str, Any]:
     counter = ctx.token_counter()
     manifest = {
         "tool": {"name": "tio-data", "version": __version__},
-        "fingerprint": ctx.fingerprint(),
+        "fingerprint": {**ctx.fingerprint(), INPUTS_KEY: inputs_digest(inputs)},
         "schema_version": SCHEMA_VERSION,
         "recipe": {
             "name": ctx.recipe.name,

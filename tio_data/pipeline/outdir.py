@@ -41,6 +41,7 @@ from tio_data.files import (
     temporary_target,
     write_json,
 )
+from tio_data.pipeline.context import same_configuration
 from tio_data.pipeline.stages import PlanSummary, read_stage
 from tio_data.pipeline.workdir import WorkDir
 
@@ -479,7 +480,7 @@ def empty_out(wd: WorkDir, contents: OutContents) -> None:
 
 def _check_reusable(wd: WorkDir, contents: OutContents, fingerprint: dict[str, str]) -> None:
     assert contents.manifest is not None
-    if contents.manifest.get("fingerprint") != fingerprint:
+    if not same_configuration(contents.manifest.get("fingerprint"), fingerprint):
         raise BuildError(
             f"{wd.out} holds a finished build of another recipe, exclusion list or version; "
             "use another --out or --overwrite"

@@ -24,16 +24,17 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from tio_data.adapters.base import ReadContext
+from tio_data.adapters.base import Adapter, ReadContext
 from tio_data.errors import InputDriftError
 from tio_data.files import tmp_path
 from tio_data.images import ImageProber
-from tio_data.pipeline.context import BuildContext
+from tio_data.pipeline.context import BuildContext, check_input_size, shown_path
 from tio_data.pipeline.render import expansions, unrenderable
 from tio_data.pipeline.stages import (
     SCAN_INDEX_SCHEMA,
     SCAN_RECORDS_SCHEMA,
     ScanStats,
+    SideFileStats,
     read_arrow,
     read_stage,
     write_arrow,
@@ -42,6 +43,7 @@ from tio_data.pipeline.stages import (
 from tio_data.pipeline.workdir import is_done, mark_done
 from tio_data.prompts import TaskRenderer, get_task
 from tio_data.readers import Retraction
+from tio_data.recipe import LimitsSpec
 from tio_data.safe_io import open_regular
 from tio_data.schema import RECORD_TYPES, Record, Reject, record_from_json
 
@@ -122,21 +124,50 @@ def _tasks_by_split(ctx: BuildContext, source: str) -> dict[str, list[_SplitTask
     return out
 
 
-def _file_facts(path: Path, *, hash_it: bool) -> tuple[int, str | None]:
+def _file_facts(
+    path: Path, shown: str, limits: LimitsSpec, *, hash_it: bool
+) -> tuple[int, str | None]:
     """(bytes, sha256) of an input file; sha256 is None for what is not a regular file
     (a FIFO is never opened for reading, so it cannot hang the scan), or when another
-    scan task of the same file hashes it (``hash_it`` False: finalize copies its hash)."""
+    scan task of the same file hashes it (``hash_it`` False: finalize copies its hash).
+    The size limit comes first: a file over ``limits.max_input_bytes`` (also one that grew
+    past it since the build started) is an :class:`InputTooLargeError`, never hashed in
+    full."""
+    check_input_size(path, shown, limits)
     try:
         with open_regular(path) as fh:
             size = os.fstat(fh.fileno()).st_size
             if not hash_it:
                 return size, None
             h = hashlib.sha256()
+            read = 0
             while chunk := fh.read(1 << 20):
+                read += len(chunk)
+                if read > limits.max_input_bytes:  # it grows while it is read
+                    check_input_size(path, shown, limits)
+                    break
                 h.update(chunk)
             return size, h.hexdigest()
     except OSError:
         return 0, None
+
+
+def _side_file_stats(
+    ctx: BuildContext, adapter: Adapter, index: int
+) -> list[SideFileStats]:
+    """The side files of scan task ``index``, each hashed by the first task of its source
+    that lists it (finalize copies that hash to the others)."""
+    task = ctx.scan_tasks[index]
+    earlier: set[Path] = set()
+    for t in ctx.scan_tasks[:index]:
+        if t.source == task.source:
+            earlier.update(adapter.side_files(t.file))
+    out = []
+    for path in adapter.side_files(task.file):
+        shown = shown_path(ctx.sources_root, path)
+        size, sha256 = _file_facts(path, shown, ctx.recipe.limits, hash_it=path not in earlier)
+        out.append(SideFileStats(file=shown, bytes=size, sha256=sha256))
+    return out
 
 
 def first_task_of_its_file(ctx: BuildContext, index: int) -> int:
@@ -274,7 +305,12 @@ def run_scan_task(ctx: BuildContext, index: int) -> int:
     os.replace(tmp_index, index_path)
     os.replace(tmp_records, records_path)
     os.replace(tmp_rejects, rejects_path)
-    size, sha256 = _file_facts(task.file.path, hash_it=first_task_of_its_file(ctx, index) == index)
+    size, sha256 = _file_facts(
+        task.file.path,
+        task.file.rel,
+        recipe.limits,
+        hash_it=first_task_of_its_file(ctx, index) == index,
+    )
     stats = ScanStats(
         source=task.source,
         file=task.file.rel,
@@ -288,6 +324,7 @@ def run_scan_task(ctx: BuildContext, index: int) -> int:
         counters=dict(sorted(rctx.counters.items())),
         rejected_evaluation_images=sorted(tally.eval_images, key=lambda t: [x or "" for x in t]),
         rejected_evaluation_without_image=dict(sorted(tally.eval_without_image.items())),
+        side_files=_side_file_stats(ctx, adapter, index),
     )
     write_stage(stats_path, stats)
     mark_done(base)

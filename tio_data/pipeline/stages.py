@@ -128,6 +128,16 @@ def write_stage(path: Path, value: _Stage) -> None:
     write_json(path, value.model_dump(mode="json"))
 
 
+class SideFileStats(_Stage):
+    """A file besides its input file that a scan task read (:meth:`Adapter.side_files`)."""
+
+    file: str = Field(description="relative to the sources root (absolute when outside it)")
+    bytes: int
+    sha256: str | None = Field(
+        description="null when not a regular file, or when an earlier task of the source hashed it"
+    )
+
+
 class ScanStats(_Stage):
     """What one scan task read from one input file."""
 
@@ -146,6 +156,9 @@ class ScanStats(_Stage):
     )
     rejected_evaluation_without_image: dict[str, int] = Field(
         description="per split: rejected evaluation records that did not say their image"
+    )
+    side_files: list[SideFileStats] = Field(
+        default_factory=list, description="the other files the task read (instances.json, ...)"
     )
 
 
