@@ -42,6 +42,7 @@ if TYPE_CHECKING:
 
 MAX_RETRIES = 3  # resubmissions of a task whose worker process or node died
 LOCAL_OBJECT_STORE_BYTES = 128 << 20  # it holds only the context and the tasks' counts
+CONNECT_SECONDS = 10.0  # a --ray-address that does not accept a connection by then is refused
 STOP_WAIT_SECONDS = 60.0  # after a failure, how long to wait for cancelled tasks to stop
 # Distributions whose version shapes the bytes a task writes (codecs, parquet writer).
 OUTPUT_DISTRIBUTIONS = ("tio-data", "pillow", "pyarrow", "numpy", "simplejpeg", "PyTurboJPEG")
@@ -90,6 +91,26 @@ def _package_digest() -> str:
     return digest.hexdigest()[:16]
 
 
+def _check_reachable(address: str, timeout: float = CONNECT_SECONDS) -> None:
+    """One bounded TCP connect to ``host:port`` (or ``ray://host:port``) before
+    ``ray.init``, which on an address where nothing listens retries for ever with GCS
+    warnings: :class:`BuildError` at once on a refusal, after ``timeout`` seconds on
+    silence. ``auto`` and other forms are left to Ray."""
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not port.isdigit() or not host:
+        return
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout):
+            pass
+    except OSError as exc:
+        why = "timed out" if isinstance(exc, TimeoutError) else exc.strerror or str(exc)
+        raise BuildError(
+            f"--ray-address {address}: cannot connect to the Ray cluster there ({why}; the "
+            f"connect waits at most {timeout:.0f} s); start it (ray start --head) or check "
+            "the address"
+        ) from None
+
+
 @contextmanager
 def ray_session(spec: ExecutorSpec) -> Iterator[None]:
     """Connected to Ray for the duration: to ``spec.ray_address`` (or ``RAY_ADDRESS``),
@@ -112,6 +133,7 @@ def ray_session(spec: ExecutorSpec) -> Iterator[None]:
         }
     else:
         options["address"] = address
+        _check_reachable(address)
     try:
         ray.init(**options)
     except ConnectionError as exc:
