@@ -66,6 +66,18 @@ from tio_data.pipeline.context import same_configuration
 from tio_data.pipeline.workdir import WorkDir
 
 LOCK = ".tio-data.lock"
+# Every request ends in bounded time: a silent or failing server is one error, not a hang.
+# s3fs retries a call (5xx, timeouts) S3FS_RETRIES times (its default: 5), botocore each
+# attempt ``max_attempts`` times; worst case per call about 3 x 2 x read_timeout.
+# --storage-options replaces the client's (e.g. {"config_kwargs": {"read_timeout": 300}}).
+S3FS_RETRIES = 3
+BOUNDED_CLIENT: dict[str, Any] = {
+    "config_kwargs": {
+        "connect_timeout": 10,
+        "read_timeout": 60,
+        "retries": {"max_attempts": 2, "mode": "standard"},
+    },
+}
 PUBLISHING = ".tio-data.publish.json"  # an unfinished publish: its files and fingerprint
 MANIFEST = "manifest.json"
 DELETING = ".manifest.json.deleting"  # an --overwrite in progress: the old manifest
@@ -243,11 +255,13 @@ class Store:
                 f"--out {dest.url} needs fsspec and s3fs: pip install 'tio-data[s3]'"
             ) from None
         self.dest = dest
-        options = {"use_listings_cache": False, "skip_instance_cache": True}
+        options = {"use_listings_cache": False, "skip_instance_cache": True, **BOUNDED_CLIENT}
         with self.errors():
             try:  # the client is made here, so that a misspelled option is a clear error
                 self.fs = fsspec.filesystem(dest.protocol, **(options | storage_options))
                 self.fs.connect()
+                if hasattr(self.fs, "retries"):
+                    self.fs.retries = S3FS_RETRIES
             except TypeError as exc:
                 raise BuildError(f"--storage-options for {dest.url}: {exc}") from None
 
