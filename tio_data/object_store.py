@@ -62,9 +62,22 @@ from urllib.parse import unquote
 
 from tio_data.files import dumps, read_json, sha256_file
 from tio_data.pipeline import BuildError, BuildResult, prepare_context, run_build
+from tio_data.pipeline.context import same_configuration
 from tio_data.pipeline.workdir import WorkDir
 
 LOCK = ".tio-data.lock"
+# Every request ends in bounded time: a silent or failing server is one error, not a hang.
+# s3fs retries a call (5xx, timeouts) S3FS_RETRIES times (its default: 5), botocore each
+# attempt ``max_attempts`` times; worst case per call about 3 x 2 x read_timeout.
+# --storage-options replaces the client's (e.g. {"config_kwargs": {"read_timeout": 300}}).
+S3FS_RETRIES = 3
+BOUNDED_CLIENT: dict[str, Any] = {
+    "config_kwargs": {
+        "connect_timeout": 10,
+        "read_timeout": 60,
+        "retries": {"max_attempts": 2, "mode": "standard"},
+    },
+}
 PUBLISHING = ".tio-data.publish.json"  # an unfinished publish: its files and fingerprint
 MANIFEST = "manifest.json"
 DELETING = ".manifest.json.deleting"  # an --overwrite in progress: the old manifest
@@ -242,11 +255,13 @@ class Store:
                 f"--out {dest.url} needs fsspec and s3fs: pip install 'tio-data[s3]'"
             ) from None
         self.dest = dest
-        options = {"use_listings_cache": False, "skip_instance_cache": True}
+        options = {"use_listings_cache": False, "skip_instance_cache": True, **BOUNDED_CLIENT}
         with self.errors():
             try:  # the client is made here, so that a misspelled option is a clear error
                 self.fs = fsspec.filesystem(dest.protocol, **(options | storage_options))
                 self.fs.connect()
+                if hasattr(self.fs, "retries"):
+                    self.fs.retries = S3FS_RETRIES
             except TypeError as exc:
                 raise BuildError(f"--storage-options for {dest.url}: {exc}") from None
 
@@ -592,7 +607,7 @@ def check_destination(
             raise BuildError(f"{what} {url}: {why}")
         return "empty_first"
     if contents.manifest is not None:
-        if contents.manifest.get("fingerprint") != fingerprint:
+        if not same_configuration(contents.manifest.get("fingerprint"), fingerprint):
             raise BuildError(
                 f"{url} holds a finished build of another recipe, exclusion list or version; "
                 "use another --out or --overwrite"
@@ -758,7 +773,8 @@ def build_to_url(
             kept = _remove_staging(own_root, build_dir, keep=keep)
             return PublishResult(contents.manifest, True, (), (), build_dir, kept)
         staged = _staged_fingerprint(build_dir)
-        if staged is not None and staged != fingerprint and own_root is None and not overwrite:
+        other = staged is not None and not same_configuration(staged, fingerprint)
+        if other and own_root is None and not overwrite:
             raise BuildError(
                 f"--staging {build_dir} holds a build of another recipe, exclusion list or "
                 "version; use another --staging or --overwrite"
@@ -776,7 +792,7 @@ def build_to_url(
             seed=seed,
             exclude_images=exclude_images,
             keep_work=keep_work,
-            overwrite=overwrite or (staged is not None and staged != fingerprint),
+            overwrite=overwrite or other,
             progress=progress,
             tokenizer=tokenizer,
         )

@@ -18,8 +18,9 @@ from tio_data.files import read_json, sha256_file, tmp_path, write_json
 from tio_data.leakage import EvaluationSet, find_leaks
 from tio_data.manifest import Manifest
 from tio_data.paper import PAPER_TABLE, paper_key
-from tio_data.pipeline.context import BuildContext
+from tio_data.pipeline.context import INPUTS_KEY, BuildContext, inputs_digest
 from tio_data.pipeline.image_stage import stage_summary
+from tio_data.pipeline.plan import EmptyTrainingSplitError
 from tio_data.pipeline.scan import first_task_of_its_file, scan_paths
 from tio_data.pipeline.stages import PlanSummary, ScanStats, ShardStats, read_stage
 from tio_data.schema import SCHEMA_VERSION
@@ -97,6 +98,7 @@ def finalize(ctx: BuildContext) -> dict[str, Any]:
 
     # ---- inputs and read-stage rejects, in scan order
     inputs: list[dict[str, Any]] = []
+    side_files: dict[tuple[str, str], dict[str, Any]] = {}  # (source, file) -> its entry
     reject_files: list[Path] = []  # concatenated, in this order, into rejects.jsonl
     read: Counter[str] = Counter()
     rejected: dict[str, Counter[str]] = defaultdict(Counter)
@@ -107,14 +109,28 @@ def finalize(ctx: BuildContext) -> dict[str, Any]:
         entry = st.model_dump(
             include={"source", "file", "layout", "split", "bytes", "sha256", "read"}
         )
+        entry["kind"] = "records"
         first = first_task_of_its_file(ctx, i)
         if first != i:  # one file, several tasks: the first one hashed it
             entry["sha256"] = inputs[first]["sha256"]
         inputs.append(entry)
+        for side in st.side_files:  # listed once per source, with the hash its first task made
+            known = side_files.setdefault((task.source, side.file), {
+                "source": task.source,
+                "file": side.file,
+                "layout": task.file.layout,
+                "split": None,
+                "bytes": side.bytes,
+                "sha256": side.sha256,
+                "read": 0,
+                "kind": "side",
+            })
+            known["sha256"] = known["sha256"] or side.sha256
         read[task.source] += st.read
         rejected[task.source].update(st.rejected)
         counters[task.source].update(st.counters)
         reject_files.append(rejects_path)
+    inputs += side_files.values()
     reject_files.append(wd.plan_rejects)
     for s, acc in plan.accounting.items():
         if acc.duplicates:
@@ -152,9 +168,15 @@ def finalize(ctx: BuildContext) -> dict[str, Any]:
         base = wd.write_base(sh.split, sh.index)
         reject_files.append(base.with_name(base.name + ".rejects.jsonl"))
 
+    train = ctx.recipe.train_split
+    if train in plan.splits and samples_by_split[train] == 0:
+        raise EmptyTrainingSplitError(
+            f"splits.{train}: every one of its {plan.splits[train].planned} planned samples "
+            "failed at write time (their images changed or broke after the scan), so there "
+            f"is nothing to train on; the reasons are in {wd.work}/write"
+        )
     evaluation_tmp = wd.plan_dir / "evaluation_images.json"
     evaluation = EvaluationSet.read(evaluation_tmp)
-    train = ctx.recipe.train_split
     leaks = find_leaks(
         [wd.shard_parquet(s.split, s.index) for s in shards if s.split == train], evaluation
     )
@@ -198,7 +220,6 @@ def finalize(ctx: BuildContext) -> dict[str, Any]:
             "counters": dict(sorted(counters[s].items())),
         }
 
-    reject_lines = _concatenate(reject_files, tmp_path(wd.rejects))
     by_reason: Counter[str] = Counter()
     for s in records:
         by_reason.update(records[s]["rejected_by_reason"])
@@ -235,7 +256,7 @@ def finalize(ctx: BuildContext) -> dict[str, Any]:
     counter = ctx.token_counter()
     manifest = {
         "tool": {"name": "tio-data", "version": __version__},
-        "fingerprint": ctx.fingerprint(),
+        "fingerprint": {**ctx.fingerprint(), INPUTS_KEY: inputs_digest(inputs)},
         "schema_version": SCHEMA_VERSION,
         "recipe": {
             "name": ctx.recipe.name,
@@ -258,7 +279,7 @@ def finalize(ctx: BuildContext) -> dict[str, Any]:
         "tokens": None if counter is None else token_stats.report(ctx.recipe.tokens, counter),
         "rejects": {
             "records": sum(r["rejected"] for r in records.values()),
-            "lines": reject_lines,
+            "lines": 0,  # set below, once the manifest is complete
             "by_reason": dict(sorted(by_reason.items())),
             "write_stage_samples": dict(sorted(write_rejects.items())),
         },
@@ -273,6 +294,8 @@ def finalize(ctx: BuildContext) -> dict[str, Any]:
     hub_files = write_hub_files(wd.out, manifest)
     manifest["files"] = sorted([*manifest["files"], *hub_files])
     manifest = Manifest.model_validate(manifest).model_dump(mode="json")
+    # rejects.jsonl's temporary only now: nothing that can fail above leaves one in OUT
+    manifest["rejects"]["lines"] = _concatenate(reject_files, tmp_path(wd.rejects))
     tmp_path(wd.rejects).replace(wd.rejects)
     write_json(wd.evaluation_images, read_json(evaluation_tmp))
     write_json(wd.manifest, manifest, indent=1)
