@@ -40,17 +40,23 @@ from tio_data.safe_io import NotRegularFileError, open_regular, regular_file_pro
 __all__ = [
     "DEFAULT_MAX_RECORD_BYTES",
     "GZIP_MAGIC",
+    "UTF8_BOM",
     "BadItem",
+    "BadLine",
     "JsonLine",
+    "LineBlock",
     "ParquetRow",
     "Retraction",
     "iter_json_lines",
+    "iter_line_blocks",
     "iter_parquet_rows",
     "json_lines_size_hint",
     "parquet_columns",
+    "strip_utf8_bom",
 ]
 
 GZIP_MAGIC = b"\x1f\x8b"
+UTF8_BOM = b"\xef\xbb\xbf"
 DEFAULT_MAX_RECORD_BYTES = 16 << 20  # the recipe's limits.max_record_bytes default
 _READ_CHUNK = 1 << 20  # bytes read from the file at a time
 _OUT_CHUNK = 1 << 20  # decompressed bytes produced at a time (bounds a gzip bomb's cost)
@@ -400,6 +406,199 @@ def json_lines_size_hint(path: Path) -> int:
             return min(int.from_bytes(fh.read(4), "little"), _MAX_HINT_RATIO * size)
     except OSError:
         return 0
+
+
+# --------------------------------------------------------------------------- line blocks
+
+
+def strip_utf8_bom(data: bytes) -> bytes:
+    """``data`` without a leading UTF-8 byte-order mark (spreadsheet tools write one on
+    CSV exports): the one place a text file's BOM is dropped."""
+    return data[len(UTF8_BOM) :] if data.startswith(UTF8_BOM) else data
+
+
+_LINE_HEAD = 64  # bytes of a refused line kept to tell which record it was (never shown)
+_BLOCK_BYTES = 16 << 20  # bytes read at a time by iter_line_blocks
+_BLOCK_LINES = 1 << 18  # lines in one block at most (a file of blank lines: small blocks)
+
+
+@dataclass(frozen=True)
+class BadLine:
+    """A line :func:`iter_line_blocks` left out of its block: ``record_too_large`` (over
+    the limit, never held whole) or ``binary_data`` (a NUL byte: binary data, e.g. the
+    zero-filled tail a preallocated partial download leaves). ``head`` is the line's
+    first bytes, for the reader to tell whose line it was; it must never reach a detail."""
+
+    line: int
+    reason: str
+    detail: str
+    head: bytes
+
+
+@dataclass(frozen=True)
+class LineBlock:
+    """Consecutive whole lines of a file, the first being line ``first_line`` (1-based).
+    Each refused line (``bad``, in order) is there as an empty line, so every line keeps
+    its number; the last line of the file may lack its newline."""
+
+    first_line: int
+    data: bytes
+    bad: tuple[BadLine, ...]
+
+
+def _too_large(no: int, limit: int, head: bytes) -> BadLine:
+    detail = f"the line is larger than the limit ({limit} bytes)"
+    return BadLine(no, "record_too_large", detail, head)
+
+
+def _binary(no: int, head: bytes) -> BadLine:
+    detail = "the line holds NUL bytes (binary data: e.g. a partial download's zero-filled tail)"
+    return BadLine(no, "binary_data", detail, head)
+
+
+class _BlockSplitter:
+    """The state of :func:`iter_line_blocks` between reads: the line in progress (its
+    bytes while within the limit, else only its head) and whether it holds a NUL."""
+
+    def __init__(self, limit: int) -> None:
+        self.limit = limit
+        self.no = 1  # the line in progress
+        self.pending = bytearray()
+        self.head = b""  # of the line in progress once it is over the limit
+        self.over = False
+        self.nul = False
+
+    def _refusal(self) -> BadLine | None:
+        if self.over:
+            return _too_large(self.no, self.limit, self.head)
+        if self.nul:
+            return _binary(self.no, bytes(self.pending[:_LINE_HEAD]))
+        return None
+
+    def _extend(self, data: bytes) -> None:
+        """Add bytes (no newline among them) to the line in progress."""
+        if not self.over and len(self.pending) + len(data) > self.limit:
+            self.over = True
+            self.head = bytes(self.pending[:_LINE_HEAD]) + data[: _LINE_HEAD - len(self.pending)]
+            self.pending = bytearray()
+        if not self.over:
+            self.pending += data
+        if not self.nul and b"\x00" in data:
+            self.nul = True
+
+    def feed(self, chunk: bytes, newlines: np.ndarray) -> LineBlock | None:
+        """The whole lines ``chunk`` completes, as a block (None: it ends no line);
+        ``newlines`` are the offsets of its newlines."""
+        if len(newlines) == 0:
+            self._extend(chunk)
+            return None
+        first_end = int(newlines[0])
+        self._extend(chunk[:first_end])
+        first_no = self.no
+        refusal = self._refusal()
+        bad: list[BadLine] = [] if refusal is None else [refusal]
+        out = bytearray(b"\n" if refusal is not None else self.pending + b"\n")
+        # the lines that start and end within the chunk: line first_no + 1 + i is
+        # chunk[starts[i]:ends[i]]
+        starts, ends = newlines[:-1] + 1, newlines[1:]
+        over = set(np.flatnonzero(ends - starts > self.limit).tolist())
+        refused = over | self._nul_lines(chunk, newlines)
+        view = memoryview(chunk)
+        pos = first_end + 1
+        for i in sorted(refused):
+            start, end = int(starts[i]), int(ends[i])
+            out += view[pos:start]
+            out += b"\n"
+            pos = end + 1
+            no, head = first_no + 1 + i, bytes(view[start : min(end, start + _LINE_HEAD)])
+            bad.append(_too_large(no, self.limit, head) if i in over else _binary(no, head))
+        last_end = int(newlines[-1])
+        out += view[pos : last_end + 1]
+        self.no = first_no + len(newlines)
+        self.pending, self.head, self.over, self.nul = bytearray(), b"", False, False
+        self._extend(chunk[last_end + 1 :])
+        return LineBlock(first_no, bytes(out), tuple(bad))
+
+    @staticmethod
+    def _nul_lines(chunk: bytes, newlines: np.ndarray) -> set[int]:
+        """The lines within the chunk (indices as in :meth:`feed`) holding a NUL: one
+        search per such line, so a zero-filled stretch costs no array of its size."""
+        found: set[int] = set()
+        last_end = int(newlines[-1])
+        pos = chunk.find(b"\0", int(newlines[0]) + 1, last_end)
+        while pos >= 0:
+            i = int(np.searchsorted(newlines, pos)) - 1
+            found.add(i)
+            pos = chunk.find(b"\0", int(newlines[i + 1]) + 1, last_end)
+        return found
+
+    def finish(self) -> LineBlock | None:
+        """The last line, when the file does not end with a newline."""
+        if not self.pending and not self.over and not self.nul:
+            return None
+        refusal = self._refusal()
+        if refusal is not None:
+            return LineBlock(self.no, b"", (refusal,))
+        return LineBlock(self.no, bytes(self.pending), ())
+
+
+def iter_line_blocks(
+    path: Path,
+    *,
+    max_line_bytes: int = DEFAULT_MAX_RECORD_BYTES,
+    block_bytes: int = _BLOCK_BYTES,
+    max_lines: int = _BLOCK_LINES,
+) -> Iterator[LineBlock | BadItem]:
+    """A plain text file as blocks of whole lines, for a reader that parses many lines
+    at once (a CSV given to polars block by block). A block holds at most ``max_lines``
+    lines (so that a file of blank lines makes small blocks). Memory: one read of
+    ``block_bytes``, its block, and the line in progress, at most ``max_line_bytes`` (more
+    is never held: the line is refused as soon as it is over the limit and its bytes are
+    discarded up to its newline). The lines are found with numpy, so the cost per line is
+    not a Python loop's (the JSON-lines reader, :func:`_split_lines`, parses one line at a
+    time anyway).
+
+    A line over ``max_line_bytes`` (newline excluded) or holding a NUL byte is not in its
+    block: it is a :class:`BadLine` of it, an empty line in its place. A file that cannot
+    be opened is one :class:`BadItem` ``file_unreadable`` at line 1; an I/O error while
+    reading, one at the first line not read (nothing after it is read)."""
+    try:
+        fh = open_regular(path)
+    except OSError as exc:  # missing, not a regular file, permission...
+        yield BadItem("file_unreadable", _open_failure(path, exc), line=1)
+        return
+    splitter = _BlockSplitter(max_line_bytes)
+    with fh:
+        while True:
+            try:
+                chunk = fh.read(block_bytes)
+            except OSError as exc:
+                why = f"{type(exc).__name__}: {exc.strerror or exc}"
+                detail = f"the rest of the file cannot be read ({why})"
+                yield BadItem("file_unreadable", detail, line=splitter.no)
+                return
+            if not chunk:
+                break
+            for part, newlines in _parts(chunk, max_lines):
+                block = splitter.feed(part, newlines)
+                if block is not None:
+                    yield block
+    last = splitter.finish()
+    if last is not None:
+        yield last
+
+
+def _parts(chunk: bytes, max_lines: int) -> Iterator[tuple[bytes, np.ndarray]]:
+    """``chunk`` cut after every ``max_lines``-th newline, each part with the offsets of
+    its newlines (found once); the last part holds the bytes after the last newline."""
+    newlines = np.flatnonzero(np.frombuffer(chunk, dtype=np.uint8) == 10)
+    start = 0
+    for i in range(max_lines, len(newlines), max_lines):
+        cut = int(newlines[i - 1]) + 1
+        yield chunk[start:cut], newlines[i - max_lines : i] - start
+        start = cut
+    first = (len(newlines) - 1) // max_lines * max_lines if len(newlines) else 0
+    yield chunk[start:], newlines[first:] - start
 
 
 # --------------------------------------------------------------------------- parquet

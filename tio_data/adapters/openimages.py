@@ -97,11 +97,11 @@ from tio_data.boxes import (
 from tio_data.errors import TioDataError
 from tio_data.image_ids import ImageIdError, global_image_id
 from tio_data.json_documents import iter_json_items
-from tio_data.readers import BadItem
+from tio_data.readers import BadItem, LineBlock, iter_line_blocks, strip_utf8_bom
 from tio_data.recipe import SourceSpec
 from tio_data.safe_io import open_regular, read_regular, regular_file_problem
 from tio_data.schema import Detection, ObjectAnn, Provenance, Reject
-from tio_data.text import TextError, clean_text
+from tio_data.text import TextError, clean_text, safe_detail
 
 # Box CSVs per split, in the names the releases used (one split: one of them).
 BOX_FILES: dict[str, tuple[str, ...]] = {
@@ -123,6 +123,8 @@ _MAX_ID_LIST_BYTES = 256 * _MIB
 _MAX_HEADER_BYTES = 64 * 1024
 _SLICE_ROWS = 8192  # rows converted to Python at a time
 _LAYOUT_RE = re.compile(r"^classes-(v6|v7)/bucket-(\d+)-of-(\d+)$")
+_HEX16_RE = re.compile(rb"^[0-9a-f]{16}$")
+_LABEL_RE = re.compile(r"^/[a-z]/[0-9a-z_]{1,32}$")  # /m/0199g, /g/11bc5fvx3g
 
 
 class OpenImagesSetupError(TioDataError):
@@ -145,31 +147,63 @@ class ClassList:
 
 def read_class_list(path: Path, release: str) -> ClassList:
     """A boxable class list: ``LabelName,DisplayName`` rows, with the V7 header or without
-    (V4-V6). Small (601 rows), so read whole, with the csv module (names may be quoted)."""
+    (V4-V6), a UTF-8 BOM dropped. Small (601 rows), so read whole (at most 16 MiB: a huge
+    line or a zero-filled tail is a file too large), with the csv module (names may be
+    quoted). A set-up file: any bad row is an error naming the row, never quoting it."""
     try:
-        data = read_regular(path, max_bytes=_MAX_CLASS_LIST_BYTES)
+        data = strip_utf8_bom(read_regular(path, max_bytes=_MAX_CLASS_LIST_BYTES))
     except OSError as exc:
         raise OpenImagesSetupError(f"class list {path}: cannot be read ({exc})") from None
-    text = data.decode("utf-8", errors="replace").lstrip("\ufeff")
+    if b"\0" in data:
+        row = data.count(b"\n", 0, data.index(b"\0")) + 1
+        raise OpenImagesSetupError(
+            f"class list {path}: row {row} holds NUL bytes (binary data, e.g. a partial "
+            "download's zero-filled tail)"
+        )
+    text = data.decode("utf-8", errors="replace")
     names: dict[str, str] = {}
+    rows: dict[str, int] = {}
     counters: Counter[str] = Counter()
-    for i, row in enumerate(csv.reader(io.StringIO(text))):
-        if not row or (i == 0 and [c.strip() for c in row] == ["LabelName", "DisplayName"]):
-            continue
-        if len(row) != 2 or not row[0].strip() or not row[1].strip():
+    reader = csv.reader(io.StringIO(text))
+    while True:
+        try:
+            row = next(reader, None)
+        except csv.Error as exc:  # e.g. a field over the csv module's limit
             raise OpenImagesSetupError(
-                f"class list {path}: row {i + 1} is not 'LabelName,DisplayName': {row[:3]!r:.80}"
-            )
-        label = row[0].strip()
+                f"class list {path}: row {reader.line_num} is not CSV ({exc})"
+            ) from None
+        if row is None:
+            break
+        i = reader.line_num
+        if not row or (i == 1 and [c.strip() for c in row] == ["LabelName", "DisplayName"]):
+            continue
+        label = _class_row(path, i, row)
         if label in names:
-            raise OpenImagesSetupError(f"class list {path}: label {label!r} is listed twice")
+            shown = repr(label) if _LABEL_RE.match(label) else "its label"
+            raise OpenImagesSetupError(
+                f"class list {path}: row {i} repeats {shown} (first listed in row {rows[label]})"
+            )
         try:
             names[label] = clean_text(row[1].strip(), field="category", counters=counters)
         except TextError as exc:
-            raise OpenImagesSetupError(f"class list {path}: row {i + 1}: {exc}") from None
+            raise OpenImagesSetupError(f"class list {path}: row {i}: {exc}") from None
+        rows[label] = i
     if not names:
         raise OpenImagesSetupError(f"class list {path}: no classes")
     return ClassList(release, names)
+
+
+def _class_row(path: Path, i: int, row: list[str]) -> str:
+    """The label of a class-list row, or the error saying what the row lacks."""
+    if len(row) != 2:
+        problem = f"has {len(row)} fields"
+    elif not row[0].strip():
+        problem = "has an empty LabelName"
+    elif not row[1].strip():
+        problem = "has an empty DisplayName"
+    else:
+        return row[0].strip()
+    raise OpenImagesSetupError(f"class list {path}: row {i} {problem}, not 'LabelName,DisplayName'")
 
 
 # --------------------------------------------------------------------------- image-id list
@@ -239,9 +273,9 @@ def _parse_layout(layout: str) -> tuple[str, int, int]:
 
 
 def read_header(path: Path) -> list[str]:
-    """The column names of a box CSV (its first line)."""
+    """The column names of a box CSV (its first line, a UTF-8 BOM dropped)."""
     with open_regular(path) as fh:
-        line = fh.readline(_MAX_HEADER_BYTES)
+        line = strip_utf8_bom(fh.readline(_MAX_HEADER_BYTES))
     return [c.strip() for c in line.decode("utf-8", errors="replace").rstrip("\r\n").split(",")]
 
 
@@ -253,35 +287,46 @@ class _Row:
     key: str | None  # ImageID, stripped and lower-cased
     label: str | None
     coords: tuple[float | None, float | None, float | None, float | None]  # XMin, XMax, YMin, YMax
-    raw: str | None  # the coordinate fields as written, only when one is not a number
+    bad: str | None  # the coordinates (names) written but not numbers, e.g. "XMax,YMin"
     flags: tuple[str | None, ...]  # the drop_boxes_with columns
 
 
-def _bucket_rows(
-    path: Path,
+def _block_rows(
+    block: LineBlock,
+    header: Sequence[str],
     bucket: int,
     buckets: int,
     wanted: frozenset[str] | None,
     flags: Sequence[str],
-) -> pl.DataFrame:
-    """The rows of one bucket sorted by (ImageID, line), read as a stream."""
-    lf = pl.scan_csv(
-        path,
-        infer_schema=False,  # every column a string: numbers are checked per row
+) -> tuple[pl.DataFrame, int]:
+    """The rows of one bucket in a block of whole lines (polars parses the block; the
+    header line and the lines the block reader refused are not rows), and the number of
+    blank lines among them (not rows: counted, dropped here so that a file of blank
+    lines costs nothing)."""
+    schema = {name: pl.String for name in header}
+    frame = pl.read_csv(
+        block.data,
+        has_header=False,
+        schema=schema,
+        columns=[list(header).index(c) for c in (*REQUIRED_COLUMNS, *flags)],
         quote_char=None,
         encoding="utf8-lossy",
         truncate_ragged_lines=True,
         row_index_name="_line",
-        row_index_offset=2,  # the header is line 1
+        row_index_offset=block.first_line,
         raise_if_empty=False,
     )
     key = pl.col("ImageID").str.strip_chars().str.to_lowercase()
     number = {c: pl.col(c).str.strip_chars().cast(pl.Float64, strict=False) for c in COORDINATES}
-    bad_number = pl.any_horizontal(
-        *(number[c].is_null() & pl.col(c).is_not_null() for c in COORDINATES)
+    bad = [
+        pl.when(number[c].is_null() & pl.col(c).is_not_null()).then(pl.lit(c)) for c in COORDINATES
+    ]
+    size = pl.sum_horizontal(
+        *(pl.col(c).str.len_bytes().fill_null(0) + 1 for c in (*REQUIRED_COLUMNS, *flags))
     )
-    raw = pl.concat_str([pl.col(c).fill_null("") for c in COORDINATES], separator=",")
     hex_prefix = key.str.slice(0, 8).str.to_integer(base=16, strict=False).fill_null(0)
+    refused = [b.line for b in block.bad]
+    lf = frame.lazy().filter((pl.col("_line") >= 2) & ~pl.col("_line").is_in(refused))
     lf = lf.filter((hex_prefix % buckets) == bucket)
     if wanted is not None:
         lf = lf.filter(key.is_in(sorted(wanted)))
@@ -290,10 +335,51 @@ def _bucket_rows(
         key.alias("_key"),
         pl.col("LabelName").str.strip_chars(),
         *(number[c].alias(c) for c in COORDINATES),
-        pl.when(bad_number).then(raw).otherwise(None).alias("_raw"),
+        pl.concat_str(bad, separator=",", ignore_nulls=True).replace("", None).alias("_bad"),
         *(pl.col(c).str.strip_chars() for c in flags),
+        size.cast(pl.Int64).alias("_size"),
     )
-    return lf.sort(["_key", "_line"], nulls_last=False).collect(engine="streaming")
+    frame = lf.collect()
+    blank = (
+        pl.col("_key").fill_null("").eq("")
+        & pl.col("LabelName").fill_null("").eq("")
+        & pl.all_horizontal(*(pl.col(c).is_null() for c in COORDINATES))
+    )
+    blanks = frame.filter(blank).height
+    return (frame.filter(~blank) if blanks else frame), blanks
+
+
+def _sorted_rows(frames: list[pl.DataFrame]) -> pl.DataFrame:
+    """A bucket's rows sorted by (ImageID, line); ``frames`` is emptied (one copy held)."""
+    rows = pl.concat(frames, rechunk=False) if frames else None
+    frames.clear()
+    if rows is None:
+        return pl.DataFrame()
+    return rows.sort(["_key", "_line"], nulls_last=False)
+
+
+def _split_too_large(frame: pl.DataFrame, limit: int) -> tuple[pl.DataFrame, pl.DataFrame]:
+    """The rows of the images whose rows hold more than ``limit`` bytes of the fields read
+    (an image's rows are its record: ``limits.max_record_bytes`` bounds it, so an image
+    of a million boxes is one reject, never a million objects in memory), and the images
+    cut: their key, first line, rows and bytes."""
+    per_image = (
+        frame.filter(pl.col("_key").is_not_null())
+        .group_by("_key")
+        .agg(pl.col("_line").min(), pl.len().alias("rows"), pl.col("_size").sum())
+        .filter(pl.col("_size") > limit)
+        .sort("_line")
+    )
+    if per_image.height == 0:
+        return frame, per_image
+    return frame.filter(~pl.col("_key").is_in(per_image["_key"].implode())), per_image
+
+
+def _line_key(head: bytes) -> str | None:
+    """The ImageID a refused line starts with, when it has the form of one (the line is
+    then that image's: a row of an evaluation image lost to a bad line still excludes it)."""
+    field = head.split(b",", 1)[0].strip().lower()
+    return field.decode("ascii") if _HEX16_RE.match(field) else None
 
 
 def _rows(frame: pl.DataFrame, n_flags: int) -> Iterator[_Row]:
@@ -315,10 +401,6 @@ def _groups(rows: Iterator[_Row]) -> Iterator[list[_Row]]:
         yield group
 
 
-def _is_blank(row: _Row) -> bool:
-    return row.key is None and row.label is None and all(c is None for c in row.coords)
-
-
 @dataclass(frozen=True)
 class _Box:
     line: int
@@ -332,19 +414,16 @@ def _check_row(row: _Row, classes: ClassList) -> _Box:
         raise RecordError("record_invalid", "missing field 'ImageID'")
     if row.label is None:
         raise RecordError("record_invalid", "missing field 'LabelName'")
+    if row.bad is not None:
+        raise BoxError("box_malformed", f"not a number: {row.bad}")
     for name, value in zip(COORDINATES, row.coords, strict=True):
         if value is None:
-            if row.raw is not None:
-                raise BoxError(
-                    "box_malformed",
-                    f"a coordinate is not a number: {','.join(COORDINATES)} = {row.raw}",
-                )
             raise RecordError("record_invalid", f"missing field {name!r}")
     category = classes.names.get(row.label)
     if category is None:
-        raise RecordError(
-            "label_unknown", f"label {row.label!r} is not in the {classes.release} class list"
-        )
+        # the label is quoted only when it has a label's form (never arbitrary file bytes)
+        shown = repr(row.label) if _LABEL_RE.match(row.label) else "the LabelName"
+        raise RecordError("label_unknown", f"{shown} is not in the {classes.release} class list")
     x_min, x_max, y_min, y_max = row.coords
     norm = clamp_normalized((x_min, y_min, x_max, y_max))  # type: ignore[arg-type]
     validate_pixel_box(norm, 1.0, 1.0, tolerance_px=0.0)  # NaN, inverted, zero area
@@ -458,6 +537,12 @@ class OpenImagesAdapter(Adapter):
         if problem is not None:
             raise SourceNotFoundError(f"source {self.source!r}: {path}: {problem}")
         header = read_header(path)
+        repeated = sorted({c for c in header if header.count(c) > 1})
+        if repeated:
+            raise SourceNotFoundError(
+                f"source {self.source!r}: {path}: its header repeats the column(s) "
+                f"{', '.join(repeated)[:200]}"
+            )
         needed = (*REQUIRED_COLUMNS, *self.options["drop_boxes_with"])
         missing = [c for c in needed if c not in header]
         if missing:
@@ -476,14 +561,49 @@ class OpenImagesAdapter(Adapter):
         if problem is not None:
             yield self.reject(f, "file_unreadable", f"the box CSV is {problem}", line=1)
             return
+        limit = ctx.limits.max_record_bytes
+        frames: list[pl.DataFrame] = []
         try:
-            frame = _bucket_rows(f.path, bucket, buckets, wanted, flags)
+            header = read_header(f.path)
+            for block in iter_line_blocks(f.path, max_line_bytes=limit):
+                if isinstance(block, BadItem):  # the file cannot be read (further)
+                    if bucket == 0:  # one task of the file reports it
+                        yield self.reject_bad(f, block)
+                    return
+                yield from self._refused_lines(f, ctx, block, bucket, buckets)
+                rows, blanks = _block_rows(block, header, bucket, buckets, wanted, flags)
+                frames.append(rows)
+                if blanks:
+                    ctx.counters["csv/blank_lines"] += blanks
         except (pl.exceptions.PolarsError, OSError) as exc:
             detail = f"the box CSV cannot be read: {type(exc).__name__}: {exc}"
-            yield self.reject(f, "file_unreadable", detail, line=1)
+            yield self.reject(f, "file_unreadable", safe_detail(detail, 200), line=1)
             return
+        if not frames:
+            return
+        frame, too_large = _split_too_large(_sorted_rows(frames), limit)
+        for key, line, rows, size in too_large.iter_rows():
+            detail = (
+                f"the image's {rows} rows hold {size} bytes, more than the limit "
+                f"({limit} bytes, limits.max_record_bytes)"
+            )
+            row = _Row(line, key, None, (None,) * 4, None, ())
+            yield self._row_reject(f, ctx, row, RecordError("record_too_large", detail))
         for group in _groups(_rows(frame, len(flags))):
             yield from self._read_image(f, ctx, group, classes, flags)
+
+    def _refused_lines(
+        self, f: InputFile, ctx: ReadContext, block: LineBlock, bucket: int, buckets: int
+    ) -> Iterator[Reject]:
+        """The rejects of this bucket's lines the block reader refused (over the limit,
+        binary): a line whose start names an image belongs to that image's bucket, any
+        other to bucket 0, so exactly one task of the file reports it."""
+        for bad in block.bad:
+            key = _line_key(bad.head)
+            if (0 if key is None else bucket_of(key, buckets)) != bucket:
+                continue
+            row = _Row(bad.line, key, None, (None,) * 4, None, ())
+            yield self._row_reject(f, ctx, row, RecordError(bad.reason, bad.detail))
 
     def _read_image(
         self,
@@ -495,10 +615,7 @@ class OpenImagesAdapter(Adapter):
     ) -> Iterator[Detection | Reject]:
         """The rejects of an image's bad rows, then its record or its reject."""
         key = group[0].key
-        if key is None:  # rows without an ImageID come one per group
-            if _is_blank(group[0]):
-                ctx.counters["csv/blank_lines"] += 1
-                return
+        if key is None:  # rows without an ImageID come one per group (blank lines: none)
             yield self._row_reject(
                 f, ctx, group[0], RecordError("record_invalid", "missing field 'ImageID'")
             )
@@ -508,7 +625,8 @@ class OpenImagesAdapter(Adapter):
         try:
             global_id = global_image_id("openimages", key)
         except ImageIdError as exc:
-            make = partial(_raise, RecordError(exc.code, f"ImageID {key!r}: {exc}"))
+            detail = f"the ImageID ({len(key)} characters) is not 16 hexadecimal digits"
+            make = partial(_raise, RecordError(exc.code, detail))
             yield self.guarded(f, prov, key, make, ctx, peek=peek)
             return
         boxes: list[_Box] = []

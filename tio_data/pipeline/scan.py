@@ -40,7 +40,7 @@ from tio_data.pipeline.stages import (
     write_stage,
 )
 from tio_data.pipeline.workdir import is_done, mark_done
-from tio_data.prompts import TaskRenderer, get_task
+from tio_data.prompts import RenderError, TaskRenderer, get_task
 from tio_data.readers import Retraction
 from tio_data.safe_io import open_regular
 from tio_data.schema import RECORD_TYPES, Record, Reject, record_from_json
@@ -302,11 +302,14 @@ def _check_renderable(record: Record, tasks: list[_SplitTask]) -> tuple[Record, 
         why = unrenderable(record, t.task, t.style)
         if why is not None:
             return Reject.of_record(record, "dialog_too_short", why)
-    draws = {
-        f"{record.split}/{t.task.name}": expansions(record, t.task, t.style)
-        for t in tasks
-        if t.expand
-    }
+    try:  # a task may refuse to enumerate a record too large for it
+        draws = {
+            f"{record.split}/{t.task.name}": expansions(record, t.task, t.style)
+            for t in tasks
+            if t.expand
+        }
+    except RenderError as err:
+        return Reject.of_record(record, err.code, str(err))
     return record, json.dumps(draws, sort_keys=True, separators=(",", ":"))
 
 

@@ -30,12 +30,19 @@ style  name         choice                               TiO
 ``c`` is the index of the category in the record's sorted distinct categories (TiO draws it
 uniformly among them), ``i_j`` index the category's sorted boxes.
 
-``expand`` (every valid draw, bounded): per category, style 0 for every k in 1..num with the
-first k sorted boxes (drawing the same box twice is a training-time accident, not a
-distinct answer), style 1 for every m in num+1..num+4, styles 2 and 3 once; style 4 once,
-with a ticket derived from the record's uid. ``openimages_existence`` expands to one
-positive per category and as many negatives, whose tickets are spread evenly so that they
-name distinct absent categories while the vocabulary has enough of them.
+``expand`` (every valid draw, at most :data:`MAX_EXPANDED_INTS` integers of choices): per
+category, style 0 for every k in 1..num with the first k sorted boxes (drawing the same box
+twice is a training-time accident, not a distinct answer), style 1 for every m in
+num+1..num+4, styles 2 and 3 once; style 4 once, with a ticket derived from the record's
+uid. ``openimages_existence`` expands to one positive per category and as many negatives,
+whose tickets are spread evenly so that they name distinct absent categories while the
+vocabulary has enough of them.
+
+Cost: ``draw``, ``render``, the renderability check and a draw's probability are linear in
+the record's boxes (computed from the per-category counts, never from the expansion), so
+``draw: random`` renders an image of any number of boxes the adapter admits (its rows are
+bounded by ``limits.max_record_bytes``); only ``draw: expand`` enumerates, and refuses a
+record whose enumeration would exceed :data:`MAX_EXPANDED_INTS`.
 
 The existence question (spec §4, "Existence question"): its wording is the recipe's
 (``RenderOptions.extra["existence"]``, fields ``question``, ``yes``, ``no``, each may use
@@ -94,6 +101,52 @@ def detection_view(record: Detection) -> DetectionView:
     categories = tuple(sorted(by_category))
     regions = tuple(tuple(t for _, _, t in sorted(by_category[c])) for c in categories)
     return DetectionView(categories, regions)
+
+
+def category_counts(record: Detection) -> tuple[int, ...]:
+    """The number of boxes of each distinct category, in the sorted order of
+    :func:`detection_view` (without computing any box's tokens)."""
+    counts: dict[str, int] = {}
+    for obj in record.objects:
+        if obj.category is None:  # pragma: no cover - the adapter sets every category
+            raise RenderError("record_invalid", f"object {obj.id} has no category")
+        counts[obj.category] = counts.get(obj.category, 0) + 1
+    return tuple(counts[c] for c in sorted(counts))
+
+
+# The most integers one record's ``draw: expand`` may hold in its choices: any_k lists
+# k boxes for every k up to a category's count n, n(n+1)/2 integers, so a category of
+# 1,000 boxes needs 500,500. TiO draws one k per sample (no enumeration, no bound); a record
+# over this is rejected (``record_too_large``) by the scan, never built.
+MAX_EXPANDED_INTS = 1 << 20
+
+
+def _style_draws(style: int, nums: Sequence[int]) -> int:
+    """How many draws :meth:`OpenImagesDetection.expand` gives ``style``."""
+    return (sum(nums), 4 * len(nums), len(nums), len(nums), 1)[style]
+
+
+def _style_ints(style: int, nums: Sequence[int]) -> int:
+    """How many integers the choices of those draws hold."""
+    if style == 0:
+        return sum(n * (n + 1) // 2 + 2 * n for n in nums)
+    return (0, 8 * len(nums), len(nums), len(nums), 1)[style]
+
+
+def _is_expanded(record: Detection, draw: Draw, nums: Sequence[int]) -> bool:
+    """Whether ``draw`` is one of :meth:`OpenImagesDetection.expand`'s (turn aside)."""
+    choice = draw.choice
+    if draw.style == 4:
+        return choice == (uid_ticket(record, "absent"),)
+    if not choice or not 0 <= choice[0] < len(nums):
+        return False
+    num = nums[choice[0]]
+    if draw.style == 0:
+        k = choice[1] if len(choice) > 1 else 0
+        return 1 <= k <= num and choice[2:] == tuple(range(k))
+    if draw.style == 1:
+        return len(choice) == 2 and num + 1 <= choice[1] <= num + 4
+    return len(choice) == 1
 
 
 def spoken(category: str) -> str:
@@ -172,14 +225,21 @@ class OpenImagesDetection(TaskRenderer):
         return Draw(s, choice=(c,))
 
     def expand(self, record: Detection, style: int | None = None) -> list[Draw]:
-        view = detection_view(record)
+        nums = category_counts(record)
+        size = sum(_style_ints(s.index, nums) for s in self.candidate_styles(style))
+        if size > MAX_EXPANDED_INTS:
+            raise RenderError(
+                "record_too_large",
+                f"draw: expand would enumerate {size} integers of choices for this record's "
+                f"boxes (at most {MAX_EXPANDED_INTS}: any_k lists k boxes for every k up to "
+                "a category's count)",
+            )
         out: list[Draw] = []
         for s in self.candidate_styles(style):
             if s.index == 4:
                 out.append(Draw(4, choice=(uid_ticket(record, "absent"),)))
                 continue
-            for c, regions in enumerate(view.regions):
-                num = len(regions)
+            for c, num in enumerate(nums):
                 if s.index == 0:
                     out += [Draw(0, choice=(c, k, *range(k))) for k in range(1, num + 1)]
                 elif s.index == 1:
@@ -187,6 +247,28 @@ class OpenImagesDetection(TaskRenderer):
                 else:
                     out.append(Draw(s.index, choice=(c,)))
         return out
+
+    def unrenderable_styles(self, record: Detection, style: int | None = None) -> list[Style]:
+        """From the category counts, never the expansion (whose any_k part grows with the
+        square of a category's boxes): every style renders a record with a box, the
+        absent style any record."""
+        if category_counts(record):
+            return []
+        return [s for s in self.candidate_styles(style) if s.index != 4]
+
+    def probability(self, record: Detection, draw: Draw, style: int | None = None) -> float:
+        """:meth:`TaskRenderer.probability` (uniform within a style over :meth:`expand`'s
+        draws) in closed form from the category counts: the same value, at a cost linear
+        in the boxes, whatever their number."""
+        styles = self.candidate_styles(style)
+        if draw.style not in {s.index for s in styles}:
+            return 0.0
+        total = sum(s.weight for s in styles) if style is None else 1
+        share = 1.0 if style is not None else self.style(draw.style).weight / total
+        nums = category_counts(record)
+        if draw.turn != 0 or not _is_expanded(record, draw, nums):
+            return 0.0
+        return share / _style_draws(draw.style, nums)
 
     def render(self, record: Detection, draw: Draw, options: RenderOptions) -> Rendering:
         view = detection_view(record)
