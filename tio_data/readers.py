@@ -591,6 +591,9 @@ def iter_line_blocks(
 def _parts(chunk: bytes, max_lines: int) -> Iterator[tuple[bytes, np.ndarray]]:
     """``chunk`` cut after every ``max_lines``-th newline, each part with the offsets of
     its newlines (found once); the last part holds the bytes after the last newline."""
+    if chunk.find(b"\n") < 0:  # memchr: a stretch without newlines (a NUL tail) costs no array
+        yield chunk, np.empty(0, dtype=np.intp)
+        return
     newlines = np.flatnonzero(np.frombuffer(chunk, dtype=np.uint8) == 10)
     start = 0
     for i in range(max_lines, len(newlines), max_lines):
