@@ -22,12 +22,16 @@ Why the reading is shaped this way:
   grouped by label, one image's rows scattered through the file). Each CSV is split
   into ``ceil(bytes / bucket_mib MiB)`` scan tasks by the first 8 hex digits of the
   ImageID (``int(id[:8], 16) % n``: stable across runs and library versions, uniform
-  because the ids are hashes). A task streams the file with polars (``scan_csv``, only the
-  needed columns, the streaming engine), keeps the rows of its bucket and sorts them by
-  (ImageID, line): its memory is bounded by one bucket, never by the file, and the
-  tasks run in parallel. Measured: a task peaks at about 0.55-0.6 GB with the default
+  because the ids are hashes). A task reads the file in blocks of whole lines
+  (:func:`~tio_data.readers.iter_line_blocks`: a line over ``limits.max_record_bytes`` or
+  holding a NUL byte is refused without being held), parses each block with polars (only
+  the needed columns), keeps the rows of its bucket and sorts them by (ImageID, line): its
+  memory is bounded by one bucket and one block, never by the file or one line, and the
+  tasks run in parallel. (Measured before the blocks, with polars' streaming ``scan_csv``:
+  a task peaks at about 0.55-0.6 GB with the default
   128 MiB buckets on a 0.3 GB and on a 1.2 GB file alike (polars' scan alone holds about
-  0.35 GB); one bucket for the whole 0.3 GB file peaks at 0.95 GB.
+  0.35 GB); one bucket for the whole 0.3 GB file peaks at 0.95 GB. The blocks measured the
+  same on a 0.3 GB file: 0.44 GB and about the same time with 3 buckets.)
 * The CSV is read without quoting (no published box CSV quotes a field), so one line is one
   row and ``line`` in a reject is the line of the file (1-based, the header is line 1);
   a stray quote makes that row's fields bad instead of swallowing the rest of the file.
@@ -47,7 +51,14 @@ record, a dropped box (counted), a rejected row, a row of a rejected image):
 * A valid box that quantizes to no region is dropped (``box_dropped/box_degenerate``), as is a
   box with a flag listed in ``drop_boxes_with`` (``box_dropped/IsGroupOf``, ...); an image left
   without boxes is rejected (``box_degenerate`` / ``boxes_all_dropped``).
-* Blank lines are not rows (``csv/blank_lines``).
+* A line over ``limits.max_record_bytes`` (``record_too_large``) or holding a NUL byte
+  (``binary_data``: e.g. the zero-filled tail of a preallocated partial download) is
+  rejected at its line, reported by the task of the image its line starts with (bucket 0
+  if none); an image whose rows hold more than ``limits.max_record_bytes`` bytes of the
+  fields read is one ``record_too_large`` at its first line. Details never quote the
+  file's bytes (a label only when it has a label's form, ``/m/0199g``).
+* Blank lines are not rows (``csv/blank_lines``). A UTF-8 BOM on the box CSV or the class
+  list is dropped (:func:`~tio_data.readers.strip_utf8_bom`).
 
 So a box CSV's ``read`` count (records + rejects) is its images plus its rejected rows.
 
