@@ -72,6 +72,21 @@ RecipeOption = Annotated[
 SourcesOption = Annotated[
     Path, typer.Option(help="Folder holding the source folders the recipe names.")
 ]
+StrictLeakageOption = Annotated[
+    bool | None,
+    typer.Option(
+        "--strict-leakage/--allow-unknown-evaluation-images",
+        help="A rejected evaluation record whose image cannot be known: stop with an error "
+        "naming it (strict), or build on with a warning, the record listed in the manifest. "
+        "Default: the recipe's unknown_evaluation_images (error unless it says warn).",
+    ),
+]
+
+
+def _unknown_images_policy(strict: bool | None) -> Literal["error", "warn"] | None:
+    """The recipe override of ``--strict-leakage`` / ``--allow-unknown-evaluation-images``."""
+    return None if strict is None else "error" if strict else "warn"
+
 
 
 def default_workers() -> int:
@@ -150,6 +165,7 @@ def build(
     keep_staging: Annotated[
         bool, typer.Option(help="With an s3:// --out: keep the staging folder after upload.")
     ] = False,
+    strict_leakage: StrictLeakageOption = None,
     storage_options: Annotated[
         str | None,
         typer.Option(
@@ -179,6 +195,7 @@ def build(
         "overwrite": overwrite,
         "progress": progress,
         "tokenizer": tokenizer,
+        "unknown_evaluation_images": _unknown_images_policy(strict_leakage),
     }
     if folder is None:
         _build_to_url(
@@ -277,6 +294,7 @@ def plan(
             "only headers are read: fast, but corrupt pixel data is not seen).",
         ),
     ] = None,
+    strict_leakage: StrictLeakageOption = None,
 ) -> None:
     """What a build would make, without writing a shard.
 
@@ -301,12 +319,14 @@ def plan(
             overwrite=overwrite,
             progress=progress,
             decode=decode,
+            unknown_evaluation_images=_unknown_images_policy(strict_leakage),
         )
     )
     if as_json:
         typer.echo(report.model_dump_json(indent=2))
         return
     print_plan(report)
+    print_unknown_images(report.exclusion.model_dump())
     where = (
         f"scan and plan kept in {out}/.work: `tio-data build` with the same arguments "
         "resumes from them"
@@ -567,6 +587,7 @@ def print_summary(manifest: dict[str, Any], *, mixing: bool = False) -> None:
         f"{ex['image_sha256_total']} hashes (splits {', '.join(ex['evaluation_splits'])}); "
         f"training records removed: {removed}"
     )
+    print_unknown_images(ex)
     for split, info in manifest["splits"].items():
         if info["shortfall"]:
             err_console.print(
@@ -576,6 +597,23 @@ def print_summary(manifest: dict[str, Any], *, mixing: bool = False) -> None:
                 "(see rejects.jsonl, stage write)",
                 highlight=False,
             )
+
+
+def print_unknown_images(exclusion: dict[str, Any]) -> None:
+    """A warning per rejected evaluation record whose image is unknown (a build with
+    ``unknown_evaluation_images: warn``): its image may be in the training split."""
+    n = exclusion.get("rejected_evaluation_records_without_image", 0)
+    if not n:
+        return
+    err_console.print(
+        f"[bold yellow]warning:[/] {n} rejected evaluation record(s) do not say their image, "
+        "so it cannot be kept out of training (manifest exclusion.unknown_evaluation_images; "
+        "--strict-leakage stops the build instead):",
+        highlight=False,
+        markup=True,
+    )
+    for line in exclusion.get("unknown_evaluation_images", []):
+        err_console.print(f"  {line}", highlight=False, markup=False)
 
 
 def print_plan(report: PlanReport) -> None:

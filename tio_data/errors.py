@@ -18,3 +18,9 @@ class UnknownNameError(TioDataError, KeyError):
 class InputDriftError(TioDataError):
     """A file most of whose records fail the same structural check: a schema drift or an
     adapter bug, which must not pass for bad data. The message names the file and examples."""
+
+
+class UnknownEvaluationImageError(TioDataError):
+    """A rejected evaluation record whose image cannot be known, so that its image cannot
+    be kept out of training, while the recipe says ``unknown_evaluation_images: error``
+    (the default). The message names the file and the record."""

@@ -68,6 +68,36 @@ def global_image_id(image_source: str, raw: object) -> str:
     return f"{image_source}.{normalize(text)}"
 
 
+_WHOLE_RE = re.compile(r"^\s*([0-9]{1,20})\.0*\s*$")
+_NUMBER_IN_NAME_RE = re.compile(r"(?:^|_)([0-9]{1,20})(?:_[0-9]{1,9})?\.[A-Za-z]+$")
+
+
+def lenient_global_id(image_source: str, raw: object) -> str:
+    """:func:`global_image_id`, reading ``raw`` as leniently as an id can be read: a whole
+    float (``900000589.0``, as a JSON or pickle writer may give an integer) or its string
+    is that integer. Only for what a *rejected* record says about its image (its image
+    stays an evaluation image); a record is never accepted on a lenient id. Raises
+    :class:`ImageIdError`."""
+    if isinstance(raw, float) and raw.is_integer() and 0 <= raw < 1e20:
+        raw = int(raw)
+    elif isinstance(raw, str) and (m := _WHOLE_RE.match(raw)):
+        raw = m.group(1)
+    return global_image_id(image_source, raw)
+
+
+def id_in_file_name(image_source: str, name: object) -> str:
+    """The id a COCO-style file name carries (``COCO_train2014_000000581857.jpg``, or a
+    RefCOCO ref's ``COCO_train2014_000000581857_16.jpg``): the last number before the
+    extension (the ``_16`` of a ref's name is the ref's number, skipped). Raises
+    :class:`ImageIdError`."""
+    if not isinstance(name, str):
+        raise ImageIdError(f"a file name must be a string, got {type(name).__name__}")
+    m = _NUMBER_IN_NAME_RE.search(name.rsplit("/", 1)[-1])
+    if m is None:
+        raise ImageIdError(f"the file name {name[:60]!r} carries no image id")
+    return global_image_id(image_source, m.group(1))
+
+
 def parse_global_id(text: object) -> str:
     """A prefixed global id from a user's list (``coco.123``, ``OpenImages.0CEB...``),
     normalized. Raises :class:`ImageIdError` for an unknown prefix or a malformed id."""

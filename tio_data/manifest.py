@@ -76,6 +76,12 @@ class ExclusionCounts(_M):
         description="rejected evaluation records that could not be read far enough to know "
         "their image"
     )
+    unknown_evaluation_images: list[str] = Field(
+        default_factory=list,
+        description="the first 20 of those, one line each (file, position, record, split, "
+        "reason): their images may be in the training split (recipe unknown_evaluation_images: "
+        "warn; the default, error, stops the build at the first)",
+    )
     excluded_records: dict[str, int]
     by_source: dict[str, SourceExclusion]
 

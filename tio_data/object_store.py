@@ -728,6 +728,7 @@ def build_to_url(
     overwrite: bool = False,
     progress: bool = True,
     tokenizer: Path | None = None,
+    unknown_evaluation_images: Literal["error", "warn"] | None = None,
 ) -> PublishResult:
     """Build a recipe into the object store prefix ``url`` (see the module docstring).
 
@@ -746,6 +747,7 @@ def build_to_url(
         seed=seed,
         exclude_images=exclude_images,
         tokenizer=tokenizer,
+        unknown_evaluation_images=unknown_evaluation_images,
     ).fingerprint()
     store = Store(dest, storage_options or {})
     with RemoteLock(store) as lock:
@@ -779,6 +781,7 @@ def build_to_url(
             overwrite=overwrite or (staged is not None and staged != fingerprint),
             progress=progress,
             tokenizer=tokenizer,
+            unknown_evaluation_images=unknown_evaluation_images,
         )
         done = publish(store, build_dir, fingerprint, lock, overwrite=overwrite)
     kept = _remove_staging(own_root, build_dir, keep=keep_staging or keep_work)

@@ -318,6 +318,14 @@ class Recipe(_Strict):
         "reject the record, or repair it by dropping the unanswered agent turn",
     )
     stop_question: Literal["released", "paper"] = "released"
+    unknown_evaluation_images: Literal["error", "warn"] = Field(
+        default="error",
+        description="a rejected evaluation record whose image cannot be known (not from its "
+        "id read leniently, its annotation or its file name), so that its image cannot be kept "
+        "out of training: error stops the build naming the file and record; warn builds on, "
+        "with a warning and the record listed in the manifest (exclusion.unknown_images). "
+        "The build's --strict-leakage / --allow-unknown-evaluation-images override it",
+    )
     shard: ShardSpec = Field(default_factory=ShardSpec)
     limits: LimitsSpec = Field(default_factory=LimitsSpec)
     images: ImagesSpec = Field(default_factory=ImagesSpec)
@@ -495,6 +503,7 @@ class RecipeExtension(_Strict):
     )
     grounding_parity: Literal["reject", "repair"] | None = None
     stop_question: Literal["released", "paper"] | None = None
+    unknown_evaluation_images: Literal["error", "warn"] | None = None
     shard: ShardSpec | None = Field(default=None, description="the fields given replace the base's")
     limits: LimitsSpec | None = Field(
         default=None, description="the fields given replace the base's"
@@ -518,6 +527,7 @@ _REPLACED = (
     *_NULL_IS_A_VALUE,
     "grounding_parity",
     "stop_question",
+    "unknown_evaluation_images",
 )
 _MERGED = ("shard", "limits", "images", "existence", "tokens")
 
@@ -902,10 +912,19 @@ def resolve_recipe_path(value: str | Path) -> Path:
     )
 
 
-def load_recipe(path: str | Path, *, seed: int | None = None) -> Recipe:
+def load_recipe(
+    path: str | Path,
+    *,
+    seed: int | None = None,
+    unknown_evaluation_images: Literal["error", "warn"] | None = None,
+) -> Recipe:
     """Read and validate a recipe, following its ``extends`` chain (see
-    :class:`RecipeExtension`). ``seed`` overrides the resolved recipe's seed."""
-    return _resolve(Path(path), (), seed)
+    :class:`RecipeExtension`). ``seed`` and ``unknown_evaluation_images`` (the command
+    line's) override the resolved recipe's."""
+    recipe = _resolve(Path(path), (), seed)
+    if unknown_evaluation_images is None:
+        return recipe
+    return recipe.model_copy(update={"unknown_evaluation_images": unknown_evaluation_images})
 
 
 def _resolve(path: Path, chain: tuple[Path, ...], seed: int | None) -> Recipe:

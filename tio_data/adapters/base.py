@@ -148,10 +148,18 @@ class ImagePeek:
     embedded_sha256: str | None = None
 
     @classmethod
-    def of(cls, global_id: Callable[[], str], path: Callable[[], Path]) -> ImagePeek:
+    def of(
+        cls,
+        global_id: Callable[[], str] | Sequence[Callable[[], str]],
+        path: Callable[[], Path] | None = None,
+    ) -> ImagePeek:
         """Each part on its own: a record whose path is refused (outside the sources, or
-        naming another image) still says its image id."""
-        return cls(global_id=_lenient(global_id), path=_lenient(path))
+        naming another image) still says its image id. ``global_id`` may be several ways
+        to know the id, tried in order (the id read leniently, then what else names the
+        image: its annotation, its file name): the first that gives one wins."""
+        ways = [global_id] if callable(global_id) else list(global_id)
+        found = next((i for i in map(_lenient, ways) if i is not None), None)
+        return cls(global_id=found, path=None if path is None else _lenient(path))
 
 
 @dataclass

@@ -85,7 +85,7 @@ from tio_data.boxes import (
     pixel_xyxy,
 )
 from tio_data.errors import TioDataError
-from tio_data.image_ids import global_image_id
+from tio_data.image_ids import global_image_id, id_in_file_name, lenient_global_id
 from tio_data.json_documents import iter_json_items
 from tio_data.readers import BadItem
 from tio_data.safe_io import open_regular
@@ -102,6 +102,7 @@ COCO_IMAGE = "train2014/COCO_train2014_{:012d}.jpg"
 REF_SPLITS = {**SPLIT_ALIASES, "testA": "testA", "testB": "testB", "testC": "testC"}
 TRAIN = "train"
 BOX_AGREEMENT_PX = 0.5  # hub bbox vs its raw_anns box (pixel xyxy), per coordinate
+MAX_ID = 1 << 63  # a COCO id is an int64 (pyarrow, numpy): larger is number_out_of_range
 
 _REFS_RE = re.compile(r"^refs\((unc|umd|google)\)\.p$")
 _HUB_RE = re.compile(r"^(train|validation|valid|val|testA|testB|testC|test)(?=[-_.])")
@@ -405,7 +406,7 @@ class RefCocoAdapter(Adapter):
                 _raw_ref_id(ref),
                 partial(self._from_refer, ref, coco, f, ctx, prov),
                 ctx,
-                peek=partial(self._image_peek, ref),
+                peek=partial(self._image_peek, ref, coco),
             )
 
     def _from_refer(
@@ -502,12 +503,24 @@ class RefCocoAdapter(Adapter):
     def _image_path(self, image_id: int) -> Path:
         return self.image_file(COCO_IMAGE.format(image_id))
 
-    def _image_peek(self, ref: object) -> ImagePeek:
-        raw = ref.get("image_id") if isinstance(ref, dict) else None
-        return ImagePeek.of(
-            lambda: global_image_id("coco", raw),
-            lambda: self._image_path(_int_id(raw, "image_id")),
+    def _image_peek(self, ref: object, coco: CocoTables | None = None) -> ImagePeek:
+        """The image of a rejected ref, known any way it can be: its ``image_id`` read
+        leniently (``900000589.0`` is image 900000589), else its annotation's image
+        (``ann_id`` in ``instances.json``, or a hub row's ``raw_anns``/``raw_image_info``),
+        else its ``file_name``; the path (for the content hash) from the id found."""
+        get = ref.get if isinstance(ref, dict) else (lambda key: None)
+        peek = ImagePeek.of(
+            [
+                lambda: lenient_global_id("coco", get("image_id")),
+                lambda: _annotation_image(get("ann_id"), coco, get("raw_anns")),
+                lambda: lenient_global_id("coco", _json_object(get("raw_image_info"), "")["id"]),
+                lambda: id_in_file_name("coco", get("file_name")),
+            ]
         )
+        if peek.global_id is None:
+            return peek
+        number = int(peek.global_id.partition(".")[2])
+        return ImagePeek.of(lambda: peek.global_id or "", lambda: self._image_path(number))
 
     def _record(
         self,
@@ -574,8 +587,33 @@ def _shown(value: object) -> str:
 
 
 def _ids_of(refs: list[tuple[int, Any]], key: str) -> set[int]:
-    """The integer ids the refs give under ``key`` (others are rejected per ref)."""
-    return {r[key] for _, r in refs if isinstance(r, dict) and _is_int(r.get(key))}
+    """The ids the refs give under ``key``, read leniently (a ref with a float id is
+    rejected, but its annotation still tells its image: see ``_image_peek``)."""
+    ids = (_lenient_int(r.get(key)) for _, r in refs if isinstance(r, dict))
+    return {i for i in ids if i is not None}
+
+
+def _lenient_int(value: object) -> int | None:
+    """An id as a rejected record may give it: an integer, or a whole float; else None."""
+    if _is_int(value) and 0 <= value < MAX_ID:  # type: ignore[operator]
+        return int(value)  # type: ignore[arg-type]
+    if isinstance(value, float) and value.is_integer() and 0 <= value < MAX_ID:
+        return int(value)
+    return None
+
+
+def _annotation_image(ann_id: object, coco: CocoTables | None, raw_anns: object) -> str:
+    """The global image id of a ref's annotation: from ``instances.json`` (the refer
+    layout) or from a hub row's ``raw_anns``. Raises when it cannot be known."""
+    key = _lenient_int(ann_id)
+    if coco is not None:
+        if key is None:
+            raise RecordError("record_invalid", "no annotation id")
+        return lenient_global_id("coco", coco.annotations[key]["image_id"])
+    value = _json(raw_anns, "raw_anns")
+    if isinstance(value, list):
+        value = next(a for a in value if isinstance(a, dict) and _lenient_int(a.get("id")) == key)
+    return lenient_global_id("coco", value["image_id"])
 
 
 def _expressions(sentences: object, counters: Counter[str]) -> list[str]:

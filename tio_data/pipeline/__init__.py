@@ -57,11 +57,14 @@ def prepare_context(
     exclude_images: Path | None = None,
     image_check: Literal["decode", "header"] = "decode",
     tokenizer: Path | None = None,
+    unknown_evaluation_images: Literal["error", "warn"] | None = None,
 ) -> BuildContext:
     """The recipe read and checked against the sources (every adapter found its files,
     the split names and task kinds fit): everything a build or a plan needs, before any
-    reading or writing."""
-    recipe = load_recipe(recipe_path, seed=seed)
+    reading or writing. ``seed`` and ``unknown_evaluation_images`` override the recipe's."""
+    recipe = load_recipe(
+        recipe_path, seed=seed, unknown_evaluation_images=unknown_evaluation_images
+    )
     if not sources.is_dir():
         raise BuildError(f"sources folder not found: {sources}")
     exclude_ids = load_exclude_list(recipe_path, recipe, exclude_images)
@@ -121,6 +124,7 @@ def run_build(
     overwrite: bool = False,
     progress: bool = True,
     tokenizer: Path | None = None,
+    unknown_evaluation_images: Literal["error", "warn"] | None = None,
 ) -> BuildResult:
     """Build the corpus of a recipe from the source folders under ``sources`` into ``out``.
 
@@ -131,7 +135,13 @@ def run_build(
     a :class:`BuildError` too; the build is then unfinished and a rerun resumes it.
     """
     ctx = prepare_context(
-        recipe_path, sources, out, seed=seed, exclude_images=exclude_images, tokenizer=tokenizer
+        recipe_path,
+        sources,
+        out,
+        seed=seed,
+        exclude_images=exclude_images,
+        tokenizer=tokenizer,
+        unknown_evaluation_images=unknown_evaluation_images,
     )
     spec = ExecutorSpec(kind=executor, workers=workers, ray_address=ray_address)
     wd = ctx.workdir

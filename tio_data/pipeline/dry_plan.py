@@ -20,6 +20,7 @@ import tempfile
 from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import pyarrow as pa
@@ -54,6 +55,7 @@ def run_plan(
     overwrite: bool = False,
     progress: bool = True,
     decode: bool | None = None,
+    unknown_evaluation_images: Literal["error", "warn"] | None = None,
 ) -> PlanReport:
     """Scan and plan the build of ``recipe_path`` from ``sources`` (the arguments of
     :func:`tio_data.pipeline.run_build`); returns what it would write.
@@ -80,6 +82,7 @@ def run_plan(
             seed=seed,
             exclude_images=exclude_images,
             image_check="decode" if decode else "header",
+            unknown_evaluation_images=unknown_evaluation_images,
         )
         wd = ctx.workdir
         create_out(ctx.out)

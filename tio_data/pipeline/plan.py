@@ -40,7 +40,12 @@ from tio_data.pipeline.context import BuildContext, evaluation_split_names
 from tio_data.pipeline.hashing import hash64
 from tio_data.pipeline.image_stage import image_failures
 from tio_data.pipeline.render import encode_choice
-from tio_data.pipeline.scan import ScannedRecords, scan_index_path, scan_paths
+from tio_data.pipeline.scan import (
+    MAX_UNKNOWN_SHOWN,
+    ScannedRecords,
+    scan_index_path,
+    scan_paths,
+)
 from tio_data.pipeline.stages import (
     PLAN_SCHEMA,
     SCAN_INDEX_SCHEMA,
@@ -157,6 +162,7 @@ class EvaluationImages:
     from_splits: int  # ids taken from evaluation records (accepted or rejected)
     from_rejected: int  # of those, ids known only from rejected records
     without_image: int  # rejected evaluation records that did not say their image
+    unknown: tuple[str, ...] = ()  # the first of those, one line each (scan.unknown_image_entry)
 
 
 def _evaluation_images(
@@ -171,6 +177,7 @@ def _evaluation_images(
         hashes.update(pc.unique(t.column("image_sha256").filter(mask)).to_pylist())
     accepted = set(ids)
     without = 0
+    unknown: list[str] = []
     for task in ctx.scan_tasks:
         _, _, stats_path = scan_paths(ctx.workdir.scan_base(task.source, task.index))
         st = read_stage(stats_path, ScanStats)
@@ -183,6 +190,8 @@ def _evaluation_images(
         without += sum(
             n for split, n in st.rejected_evaluation_without_image.items() if split in eval_splits
         )
+        if any(split in eval_splits for split in st.rejected_evaluation_without_image):
+            unknown.extend(st.unknown_evaluation_images)
     from_splits = len(ids)
     ids.update(ctx.user_exclude_ids)
     return EvaluationImages(
@@ -191,6 +200,7 @@ def _evaluation_images(
         from_splits=from_splits,
         from_rejected=from_splits - len(accepted),
         without_image=without,
+        unknown=tuple(unknown[:MAX_UNKNOWN_SHOWN]),
     )
 
 
@@ -582,6 +592,7 @@ def make_plan(ctx: BuildContext, analysis: Analysis | None = None) -> PlanSummar
                 "image_ids_total": len(evaluation.ids),
                 "image_sha256_total": len(evaluation.sha256),
                 "rejected_evaluation_records_without_image": evaluation.without_image,
+                "unknown_evaluation_images": list(evaluation.unknown),
                 "excluded_records": {s: int(excluded[s].sum()) for s in sources},
                 "by_source": a.exclusion_by_source,
             }

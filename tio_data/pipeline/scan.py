@@ -25,7 +25,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from tio_data.adapters.base import ReadContext
-from tio_data.errors import InputDriftError
+from tio_data.errors import InputDriftError, UnknownEvaluationImageError
 from tio_data.files import tmp_path
 from tio_data.images import ImageProber
 from tio_data.pipeline.context import BuildContext
@@ -47,6 +47,7 @@ from tio_data.schema import RECORD_TYPES, Record, Reject, record_from_json
 
 _BATCH = 512
 _EXAMPLES = 3
+MAX_UNKNOWN_SHOWN = 20  # rejected evaluation records without an image, listed per task
 
 
 def scan_index_path(base: Path) -> Path:
@@ -89,17 +90,49 @@ class _Tally:
     eval_images: set[tuple[str, str | None, str | None]]  # (split, image id, sha256)
     eval_without_image: Counter[str]  # per split: rejected records whose image is unknown
     invalid_examples: list[str]
+    unknown_images: list[str]  # the first of those, each "file position (record): reason"
 
     def add(self, reject: Reject, ctx: ReadContext) -> None:
         self.rejected[reject.reason] += 1
         if reject.split is not None and ctx.is_evaluation(reject.split):
             if reject.image_id is None and reject.image_sha256 is None:
                 self.eval_without_image[reject.split] += 1
+                if len(self.unknown_images) < MAX_UNKNOWN_SHOWN:
+                    self.unknown_images.append(unknown_image_entry(reject))
             else:
                 self.eval_images.add((reject.split, reject.image_id, reject.image_sha256))
         if reject.reason == "record_invalid" and len(self.invalid_examples) < _EXAMPLES:
             where = f"line {reject.line}" if reject.line is not None else f"row {reject.row}"
             self.invalid_examples.append(f"{where}: {reject.detail}")
+
+
+def unknown_image_entry(reject: Reject) -> str:
+    """One line naming a rejected evaluation record whose image is unknown: its file, its
+    position, its record id when it has one, its split and its reason."""
+    where = [
+        f"{name} {value}"
+        for name, value in (("line", reject.line), ("row", reject.row), ("item", reject.item))
+        if value is not None
+    ]
+    record = f" (record {reject.record_id})" if reject.record_id is not None else ""
+    position = f" {', '.join(where)}" if where else ""
+    return f"{reject.file}{position}{record}, split {reject.split}: {reject.reason}"
+
+
+def _check_unknown_images(tally: _Tally, policy: str) -> None:
+    """Stop the build at the first rejected evaluation record whose image is unknown,
+    unless the recipe says ``unknown_evaluation_images: warn``: its image, which may be
+    in another source's training records, cannot be kept out of training."""
+    if policy != "error" or not tally.unknown_images:
+        return
+    total = sum(tally.eval_without_image.values())
+    more = f" (and {total - 1} more in this file)" if total > 1 else ""
+    raise UnknownEvaluationImageError(
+        f"{tally.unknown_images[0]}: a rejected evaluation record whose image cannot be "
+        f"known{more}, so it cannot be kept out of training; fix the record, or build with "
+        "--allow-unknown-evaluation-images (recipe: unknown_evaluation_images: warn) to "
+        "build on with a warning"
+    )
 
 
 @dataclass(frozen=True)
@@ -207,7 +240,7 @@ def run_scan_task(ctx: BuildContext, index: int) -> int:
         ),
     )
     tasks = _tasks_by_split(ctx, task.source)
-    tally = _Tally(Counter(), set(), Counter(), [])
+    tally = _Tally(Counter(), set(), Counter(), [], [])
     retractions: list[Retraction] = []
     n_records = 0
     index_path = scan_index_path(base)
@@ -271,6 +304,7 @@ def run_scan_task(ctx: BuildContext, index: int) -> int:
 
     read = n_records + sum(tally.rejected.values())
     _check_drift(task.file.rel, read, tally, recipe.limits)
+    _check_unknown_images(tally, recipe.unknown_evaluation_images)
     os.replace(tmp_index, index_path)
     os.replace(tmp_records, records_path)
     os.replace(tmp_rejects, rejects_path)
@@ -288,6 +322,7 @@ def run_scan_task(ctx: BuildContext, index: int) -> int:
         counters=dict(sorted(rctx.counters.items())),
         rejected_evaluation_images=sorted(tally.eval_images, key=lambda t: [x or "" for x in t]),
         rejected_evaluation_without_image=dict(sorted(tally.eval_without_image.items())),
+        unknown_evaluation_images=tally.unknown_images,
     )
     write_stage(stats_path, stats)
     mark_done(base)

@@ -147,6 +147,10 @@ class ScanStats(_Stage):
     rejected_evaluation_without_image: dict[str, int] = Field(
         description="per split: rejected evaluation records that did not say their image"
     )
+    unknown_evaluation_images: list[str] = Field(
+        default_factory=list,
+        description="the first of those (file, position, record, split, reason), one line each",
+    )
 
 
 class ShardPlan(_Stage):
