@@ -89,7 +89,7 @@ from tio_data.adapters.base import (
 )
 from tio_data.boxes import BoxError, check_box_renders, coco_xywh_to_xyxy
 from tio_data.errors import TioDataError
-from tio_data.image_ids import global_image_id
+from tio_data.image_ids import global_image_id, id_in_file_name, lenient_global_id
 from tio_data.json_documents import JsonItem, iter_json_items
 from tio_data.readers import BadItem
 from tio_data.schema import Detection, ObjectAnn, Provenance, Reject
@@ -128,7 +128,8 @@ class _Annotations:
     image_row: dict[int, int] = field(default_factory=dict)  # image id -> index in images
     image_size: dict[int, tuple[int, int] | RecordError] = field(default_factory=dict)
     categories: dict[int, str] = field(default_factory=dict)  # id -> cleaned name
-    bad_images: list[tuple[int, RecordError]] = field(default_factory=list)  # (row, error)
+    # (row, error, the image's global id when a lenient reading still tells it)
+    bad_images: list[tuple[int, RecordError, str | None]] = field(default_factory=list)
     damage: str | None = None  # why not every annotation could be read
 
 
@@ -205,12 +206,16 @@ class CocoInstancesAdapter(Adapter):
                 table.damage = table.damage or f"{item.reason}: {item.detail}"
             else:
                 _keep(table, item, ctx.counters)
-        for row, err in table.bad_images:
-            yield self.guarded(f, Provenance(file=f.rel, row=row), None, partial(_raise, err), ctx)
+        for row, err, known in table.bad_images:
+            prov = Provenance(file=f.rel, row=row)
+            peek = None if known is None else partial(self._known_peek, known, split, year)
+            yield self.guarded(f, prov, None, partial(_raise, err), ctx, peek=peek)
         order = np.argsort(np.frombuffer(table.image_id, dtype=np.int64), kind="stable")
         sorted_ids = np.frombuffer(table.image_id, dtype=np.int64)[order]
         for image_id, row in table.image_row.items():  # in images order
-            lo, hi = np.searchsorted(sorted_ids, [image_id, image_id + 1])
+            # both ends by side, never image_id + 1: 2**63 - 1 + 1 is not an int64
+            lo = int(np.searchsorted(sorted_ids, image_id, side="left"))
+            hi = int(np.searchsorted(sorted_ids, image_id, side="right"))
             prov = Provenance(file=f.rel, row=row)
             rel = image_relative_path(split, year, image_id)
             make = partial(self._detection, f, ctx, table, image_id, order[lo:hi], rel, prov)
@@ -230,6 +235,11 @@ class CocoInstancesAdapter(Adapter):
 
     def _image_peek(self, image_id: int, rel: str) -> ImagePeek:
         return ImagePeek.of(lambda: global_image_id("coco", image_id), lambda: self.image_file(rel))
+
+    def _known_peek(self, global_id: str, split: str, year: str) -> ImagePeek:
+        """The image of an entry rejected for its id, known from a lenient reading."""
+        rel = image_relative_path(split, year, int(global_id.partition(".")[2]))
+        return ImagePeek.of(lambda: global_id, lambda: self.image_file(rel))
 
     def _detection(
         self,
@@ -305,13 +315,14 @@ def _keep(table: _Annotations, item: JsonItem, counters: Counter[str]) -> None:
         key = _int(value.get("id")) if isinstance(value, dict) else None
         if key is None:
             err = RecordError("record_invalid", f"images[{item.index}] has no integer id")
-            table.bad_images.append((item.index, err))
+            known = _lenient_id(value, "id", "file_name")
+            table.bad_images.append((item.index, err, known))
         elif key in table.image_row:
             err = RecordError(
                 "duplicate_record",
                 f"image id {key} is already listed at images[{table.image_row[key]}]",
             )
-            table.bad_images.append((item.index, err))
+            table.bad_images.append((item.index, err, f"coco.{key}"))
         else:
             table.image_row[key] = item.index
             table.image_size[key] = _size(value)
@@ -319,7 +330,8 @@ def _keep(table: _Annotations, item: JsonItem, counters: Counter[str]) -> None:
     image_id = _int(value.get("image_id")) if isinstance(value, dict) else None
     if image_id is None:
         err = RecordError("record_invalid", f"annotations[{item.index}] has no integer image_id")
-        table.bad_images.append((item.index, err))  # no image to give it to: its own reject
+        # no image to give it to: its own reject, on the image a lenient reading finds
+        table.bad_images.append((item.index, err, _lenient_id(value, "image_id", None)))
         return
     box = _xywh(value.get("bbox"))
     if value.get("iscrowd") == 1:
@@ -331,6 +343,17 @@ def _keep(table: _Annotations, item: JsonItem, counters: Counter[str]) -> None:
     table.image_id.append(image_id)
     table.category_id.append(-1 if category_id is None else category_id)
     table.box.extend(box)
+
+
+def _lenient_id(value: object, key: str, file_name: str | None) -> str | None:
+    """The global id an entry rejected for its id still tells: the id read leniently
+    (``5.0`` is 5), else the number of its ``file_name``; None when neither does."""
+    if not isinstance(value, dict):
+        return None
+    ways = [lambda: lenient_global_id("coco", value.get(key))]
+    if file_name is not None:
+        ways.append(lambda: id_in_file_name("coco", value.get(file_name)))
+    return ImagePeek.of(ways).global_id
 
 
 def _xywh(bbox: object) -> list[float]:

@@ -39,7 +39,7 @@ from tio_data.adapters.base import (
     pixel_size,
 )
 from tio_data.boxes import coco_xywh_to_xyxy, pixel_xyxy
-from tio_data.image_ids import global_image_id
+from tio_data.image_ids import global_image_id, id_in_file_name, lenient_global_id
 from tio_data.readers import Retraction
 from tio_data.schema import GroundingGame, Provenance, Reject
 
@@ -132,9 +132,20 @@ class GuessWhatAdapter(Adapter):
         return global_id, self._coco_path(image["file_name"], global_id), image
 
     def _peek_jsonl(self, game: Any) -> ImagePeek:
+        """A rejected game's image: its id read leniently (``589.0`` is 589), else the
+        number in its file name."""
+
+        def image() -> dict[str, Any]:
+            return game["picture"] if "picture" in game else game["image"]
+
         return ImagePeek.of(
-            lambda: self._jsonl_image_fields(game)[0],
-            lambda: self._coco_path(self._jsonl_image_fields(game)[1]["file_name"], None),
+            [
+                lambda: lenient_global_id(
+                    "coco", game["picture_id"] if "picture" in game else image()["id"]
+                ),
+                lambda: id_in_file_name("coco", image()["file_name"]),
+            ],
+            lambda: self._coco_path(image()["file_name"], None),
         )
 
     def _game_from_jsonl(
@@ -185,7 +196,10 @@ class GuessWhatAdapter(Adapter):
 
     def _peek_hub(self, row: dict[str, Any]) -> ImagePeek:
         return ImagePeek.of(
-            lambda: global_image_id("coco", row["global_image_id"]),
+            [
+                lambda: lenient_global_id("coco", row["global_image_id"]),
+                lambda: id_in_file_name("coco", row["image_path"]),
+            ],
             lambda: self._coco_path(row["image_path"], None),
         )
 

@@ -25,7 +25,7 @@ import re
 from collections.abc import Iterator, Sequence
 from functools import partial
 from itertools import zip_longest
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any
 
 import pyarrow as pa
@@ -156,8 +156,12 @@ class InvigAdapter(Adapter):
         return global_id, path
 
     def _peek_v1(self, row: dict[str, Any], ctx: ReadContext) -> ImagePeek:
+        """A rejected row's image: its id, else its file name's stem (the ImageID)."""
         return ImagePeek.of(
-            lambda: global_image_id("openimages", row["global_image_id"]),
+            [
+                lambda: global_image_id("openimages", row["global_image_id"]),
+                lambda: global_image_id("openimages", PurePosixPath(row["image_path"]).stem),
+            ],
             lambda: self.image_file(row["image_path"]),
         )
 

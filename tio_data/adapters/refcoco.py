@@ -56,15 +56,18 @@ Reject reasons of this adapter besides the shared ones (box, image, text):
 
 from __future__ import annotations
 
+import itertools
 import json
 import pickle
 import re
+import struct
+import sys
 from collections import Counter
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence, Sized
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, ClassVar
 
 from tio_data.adapters import register
 from tio_data.adapters.base import (
@@ -127,22 +130,149 @@ class RefsUnreadableError(TioDataError):
     """A refs file that cannot be loaded; the message says why (for its reject)."""
 
 
-class _PlainUnpickler(pickle.Unpickler):
-    """An unpickler that builds plain containers and scalars only.
+MAX_REFS_OBJECTS = 6_000_000  # objects one refs file may build (RefCOCO's: about 1.7M)
+_CHECK_EVERY = 4096  # reads of the pickle between two counts of the objects built
 
-    A pickle runs code by naming a callable (``os.system``, ``builtins.eval``, a class with
-    a ``__reduce__``): every such name, whatever opcode carries it (GLOBAL, STACK_GLOBAL,
-    INST, OBJ, the EXT registry), is resolved through :meth:`find_class`, which refuses all
-    of them; persistent ids are refused by the base class (no ``persistent_load``). What is
-    left are the opcodes that build dicts, lists, tuples, strings, numbers, booleans and
-    None (and sets and bytes, harmless, which the ref reader treats as malformed fields).
+
+class OutOfRange:
+    """What the unpickler gives for an integer outside int64 (a LONG opcode of more than 8
+    bytes, or a text integer of more than 19 digits): never built, so a ref holding one is
+    that ref's ``number_out_of_range`` reject, not the whole file's."""
+
+    def __repr__(self) -> str:
+        return "an integer out of range"
+
+
+OUT_OF_RANGE = OutOfRange()
+
+
+def _refused(self: _PlainUnpickler) -> None:
+    raise pickle.UnpicklingError(
+        "the pickle uses an opcode that names or calls Python code (a global, a reduce, a "
+        "persistent id or an extension code); a refs file holds plain containers and "
+        "scalars only"
+    )
+
+
+class _PlainUnpickler(pickle._Unpickler):  # type: ignore[name-defined]
+    """An unpickler that builds plain containers and scalars only, and at most
+    :data:`MAX_REFS_OBJECTS` objects.
+
+    The Python implementation of the stdlib unpickler (``pickle._Unpickler``), with a
+    dispatch table of its own: the opcodes that name or call code (GLOBAL, STACK_GLOBAL,
+    INST, OBJ, REDUCE, BUILD, NEWOBJ, NEWOBJ_EX, EXT1/2/4, PERSID, BINPERSID) are refused,
+    whatever carries them, so nothing in the file can run. Why not the C unpickler: it
+    cannot be bounded. Its memo is an array indexed by the file's LONG_BINPUT index, so a
+    9-byte pickle putting at index 2**26 makes it allocate and clear 1 GB (2**31: 32 GB),
+    and nothing counts the objects it builds (64 MB of EMPTY_DICT opcodes are 32M dicts,
+    6 GB). Here the memo is a dict, and every :data:`_CHECK_EVERY` reads (each opcode is at
+    least one) the objects built so far are counted (``sys.getallocatedblocks``); past
+    the limit the file is refused. Integers outside int64 are never built
+    (:data:`OUT_OF_RANGE`). It is about 4x slower than the C unpickler (about 3 s for a
+    21 MB refs file): the price of a bound.
     """
 
-    def find_class(self, module: str, name: str) -> Any:
+    dispatch: ClassVar[dict[int, Any]] = dict(pickle._Unpickler.dispatch)  # type: ignore[attr-defined]
+    for _op in (
+        pickle.GLOBAL,
+        pickle.STACK_GLOBAL,
+        pickle.INST,
+        pickle.OBJ,
+        pickle.REDUCE,
+        pickle.BUILD,
+        pickle.NEWOBJ,
+        pickle.NEWOBJ_EX,
+        pickle.EXT1,
+        pickle.EXT2,
+        pickle.EXT4,
+        pickle.PERSID,
+        pickle.BINPERSID,
+        pickle.NEXT_BUFFER,
+        pickle.READONLY_BUFFER,
+    ):
+        dispatch[_op[0]] = _refused
+    del _op
+
+    def __init__(self, fh: BinaryIO) -> None:
+        super().__init__(_CountingReader(fh), encoding="utf-8", errors="surrogateescape")
+
+    def find_class(self, module: str, name: str) -> Any:  # unreachable: no opcode calls it
         raise pickle.UnpicklingError(
             f"the pickle names the Python global {module[:60]}.{name[:60]}, which could run "
             "code; a refs file holds plain containers and scalars only"
         )
+
+    def load_long1(self) -> None:
+        n = self.read(1)[0]
+        self.append(_long(self.read(n)))
+
+    def load_long4(self) -> None:
+        (n,) = struct.unpack("<i", self.read(4))
+        if n < 0:
+            raise pickle.UnpicklingError("LONG pickle has negative byte count")
+        self.append(_long(self.read(n)))
+
+    def load_int(self) -> None:
+        self.append(_text_int(self.readline(), pickle.INT))
+
+    def load_long(self) -> None:
+        self.append(_text_int(self.readline(), pickle.LONG))
+
+    dispatch[pickle.LONG1[0]] = load_long1
+    dispatch[pickle.LONG4[0]] = load_long4
+    dispatch[pickle.INT[0]] = load_int
+    dispatch[pickle.LONG[0]] = load_long
+
+
+def _long(data: bytes) -> int | OutOfRange:
+    """A LONG1/LONG4 integer: int64 at most (8 bytes), else :data:`OUT_OF_RANGE`."""
+    if len(data) > 8:
+        return OUT_OF_RANGE
+    return int.from_bytes(data, "little", signed=True)
+
+
+def _text_int(line: bytes, op: bytes) -> int | bool | OutOfRange:
+    """An INT/LONG text integer (protocol 0), its digits counted before it is built."""
+    text = line.strip().rstrip(b"L")
+    if op == pickle.INT and text in (b"00", b"01"):
+        return text == b"01"
+    if len(text.lstrip(b"+-")) > 19:
+        return OUT_OF_RANGE
+    value = int(text)
+    return value if -(1 << 63) <= value < (1 << 63) else OUT_OF_RANGE
+
+
+class _CountingReader:
+    """The pickle's file as the unpickler reads it: every :data:`_CHECK_EVERY` reads, the
+    objects allocated since loading began are counted (see :class:`_PlainUnpickler`)."""
+
+    def __init__(self, fh: BinaryIO) -> None:
+        self._fh = fh
+        self._reads = 0
+        self._start = sys.getallocatedblocks()
+
+    def _count(self) -> None:
+        self._reads += 1
+        if self._reads % _CHECK_EVERY == 0:
+            built = sys.getallocatedblocks() - self._start
+            if built > MAX_REFS_OBJECTS:
+                raise RefsUnreadableError(
+                    f"the refs pickle builds more than {MAX_REFS_OBJECTS:,} objects (after "
+                    f"{self._fh.tell():,} bytes); a refs file has about one per word of its "
+                    "sentences (RefCOCO's: 1.7M)"
+                )
+
+    def read(self, n: int = -1) -> bytes:
+        self._count()
+        return self._fh.read(n)
+
+    def readinto(self, buffer: Any) -> int:
+        self._count()
+        return self._fh.readinto(buffer)  # type: ignore[attr-defined]
+
+    def readline(self) -> bytes:
+        self._count()
+        return self._fh.readline()
 
 
 # What loading a damaged pickle can raise (seen by fuzzing truncations and flipped bytes).
@@ -157,6 +287,7 @@ _PICKLE_FAILURES = (
     OverflowError,
     MemoryError,
     RecursionError,
+    struct.error,  # a truncated opcode argument
 )
 
 
@@ -182,7 +313,7 @@ def load_refs(path: Path) -> list[Any]:
 
 def _unpickle(fh: BinaryIO) -> Any:
     try:
-        return _PlainUnpickler(fh, encoding="utf-8", errors="surrogateescape").load()
+        return _PlainUnpickler(fh).load()
     except _PICKLE_FAILURES as exc:
         message = str(exc).split("\n", 1)[0][:200]
         raise RefsUnreadableError(
@@ -306,6 +437,8 @@ def _int_id(value: object, what: str) -> int:
     """A COCO id (ann_id, image_id, category_id): a non-negative integer."""
     if not _is_int(value) or value < 0:  # type: ignore[operator]
         raise RecordError("record_invalid", f"{what} must be a non-negative integer")
+    if value >= MAX_ID:  # type: ignore[operator]
+        raise RecordError("number_out_of_range", f"{what} is beyond int64")
     return int(value)  # type: ignore[arg-type]
 
 
@@ -414,6 +547,7 @@ class RefCocoAdapter(Adapter):
     ) -> ReferringExpression:
         if not isinstance(ref, dict):
             raise RecordError("record_invalid", f"a ref must be a dict, got {type(ref).__name__}")
+        check_ref_bounds(ref, max_text_bytes=ctx.limits.max_record_bytes)
         if ref_split(ref) is None:
             raise RecordError(
                 "split_invalid",
@@ -465,6 +599,7 @@ class RefCocoAdapter(Adapter):
     def _from_hub(
         self, row: dict[str, Any], f: InputFile, ctx: ReadContext, prov: Provenance
     ) -> ReferringExpression:
+        check_ref_bounds(row, max_text_bytes=ctx.limits.max_record_bytes)
         if ref_split(row) != f.split:
             raise RecordError(
                 "split_inconsistent",
@@ -564,6 +699,49 @@ class RefCocoAdapter(Adapter):
             expressions=expressions,
             provenance=prov,
         )
+
+
+MAX_REF_VALUES = 100_000  # values (containers, strings, numbers) in one ref; a real one: ~60
+
+
+def check_ref_bounds(ref: dict[str, Any], *, max_text_bytes: int) -> None:
+    """What one ref of a pickle may hold, checked before any of it is used: at most
+    :data:`MAX_REF_VALUES` values, counted as they are reached (a value the pickle's memo
+    shares is counted each time, so one sentence referenced 3M times, a 6 MB pickle, is
+    refused without being walked: a list's length is counted before its items, and a ref
+    that contains itself ends at the bound too); strings of at most ``max_text_bytes``
+    characters together (``limits.max_record_bytes``, as for a line of the other sources);
+    every integer an int64 (a ref id of 10**5000 would not even print)."""
+    stack: list[object] = [ref]
+    values = 0
+    text = 0
+    while stack:
+        value = stack.pop()
+        if value is OUT_OF_RANGE or (
+            _is_int(value) and not -MAX_ID <= value < MAX_ID  # type: ignore[operator]
+        ):
+            raise RecordError("number_out_of_range", "the ref holds an integer beyond int64")
+        if isinstance(value, str | bytes):
+            text += len(value)
+            if text > max_text_bytes:
+                raise RecordError(
+                    "record_too_large",
+                    f"the ref's strings hold more than {max_text_bytes:,} characters",
+                )
+            continue
+        if isinstance(value, dict):
+            items: Sized = value
+            children: Iterable[object] = itertools.chain(value.keys(), value.values())
+        elif isinstance(value, list | tuple | set | frozenset):
+            items = children = value
+        else:
+            continue
+        values += 2 * len(items) if isinstance(value, dict) else len(items)
+        if values > MAX_REF_VALUES:
+            raise RecordError(
+                "record_too_large", f"the ref holds more than {MAX_REF_VALUES:,} values"
+            )
+        stack.extend(children)
 
 
 def _hub_split(path: Path) -> str:

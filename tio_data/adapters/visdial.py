@@ -81,7 +81,7 @@ from tio_data.adapters.base import (
     verified_image,
 )
 from tio_data.errors import InputDriftError, TioDataError
-from tio_data.image_ids import global_image_id
+from tio_data.image_ids import global_image_id, lenient_global_id
 from tio_data.json_documents import JsonItem, iter_json_items
 from tio_data.readers import BadItem
 from tio_data.schema import DialogRound, Provenance, Reject, VisualDialog
@@ -254,9 +254,14 @@ class VisDialAdapter(Adapter):
         return global_id, self.image_file(rel, under=self.own_image_root)
 
     def _image_peek(self, dialog: Any, split: str) -> ImagePeek:
+        """A rejected dialog's image, its id read leniently (``254167.0`` is 254167)."""
+        source = "coco" if split == "train" else "visdial"
+
+        def raw() -> str:
+            return lenient_global_id(source, dialog["image_id"]).partition(".")[2]
+
         return ImagePeek.of(
-            lambda: self._image(dialog["image_id"], split)[0],
-            lambda: self._image(dialog["image_id"], split)[1],
+            lambda: self._image(raw(), split)[0], lambda: self._image(raw(), split)[1]
         )
 
     def _dialog(
