@@ -56,6 +56,7 @@ Reject reasons of this adapter besides the shared ones (box, image, text):
 
 from __future__ import annotations
 
+import copyreg
 import itertools
 import json
 import pickle
@@ -63,7 +64,7 @@ import re
 import struct
 import sys
 from collections import Counter
-from collections.abc import Iterable, Iterator, Sequence, Sized
+from collections.abc import Callable, Iterable, Iterator, Sequence, Sized
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -148,43 +149,55 @@ OUT_OF_RANGE = OutOfRange()
 
 def _refused(self: _PlainUnpickler) -> None:
     raise pickle.UnpicklingError(
-        "the pickle uses an opcode that names or calls Python code (a global, a reduce, a "
-        "persistent id or an extension code); a refs file holds plain containers and "
-        "scalars only"
+        "the pickle uses an opcode that calls Python code (a reduce, a build, a persistent "
+        "id or an out-of-band buffer); a refs file holds plain containers and scalars only"
     )
+
+
+def _extension(size: int) -> Callable[[_PlainUnpickler], None]:
+    """EXT1/2/4: the global a registered extension code names goes to ``find_class``
+    (which refuses it), never through the stdlib's cache of codes already resolved."""
+
+    def load(self: _PlainUnpickler) -> None:
+        code = int.from_bytes(self.read(size), "little")
+        key = copyreg._extension_registry.get(code)  # type: ignore[attr-defined]
+        if key is None:
+            raise pickle.UnpicklingError(f"the pickle uses the unregistered extension code {code}")
+        self.find_class(*key)
+
+    return load
 
 
 class _PlainUnpickler(pickle._Unpickler):  # type: ignore[name-defined]
     """An unpickler that builds plain containers and scalars only, and at most
     :data:`MAX_REFS_OBJECTS` objects.
 
-    The Python implementation of the stdlib unpickler (``pickle._Unpickler``), with a
-    dispatch table of its own: the opcodes that name or call code (GLOBAL, STACK_GLOBAL,
-    INST, OBJ, REDUCE, BUILD, NEWOBJ, NEWOBJ_EX, EXT1/2/4, PERSID, BINPERSID) are refused,
-    whatever carries them, so nothing in the file can run. Why not the C unpickler: it
-    cannot be bounded. Its memo is an array indexed by the file's LONG_BINPUT index, so a
-    9-byte pickle putting at index 2**26 makes it allocate and clear 1 GB (2**31: 32 GB),
-    and nothing counts the objects it builds (64 MB of EMPTY_DICT opcodes are 32M dicts,
-    6 GB). Here the memo is a dict, and every :data:`_CHECK_EVERY` reads (each opcode is at
-    least one) the objects built so far are counted (``sys.getallocatedblocks``); past
-    the limit the file is refused. Integers outside int64 are never built
-    (:data:`OUT_OF_RANGE`). It is about 4x slower than the C unpickler (about 3 s for a
-    21 MB refs file): the price of a bound.
+    The Python implementation of the stdlib unpickler (``pickle._Unpickler``) with a
+    dispatch table of its own. A pickle runs code by naming a callable (``os.system``,
+    ``builtins.eval``, a class with a ``__reduce__``) and calling it: every name, whatever
+    opcode carries it (GLOBAL, STACK_GLOBAL, INST, OBJ, EXT1/2/4), goes to
+    :meth:`find_class`, which refuses all of them, and the opcodes that call (REDUCE,
+    BUILD, NEWOBJ, NEWOBJ_EX) or hand objects over (PERSID, BINPERSID, out-of-band
+    buffers) are refused themselves. What is left builds dicts, lists, tuples, strings,
+    numbers, booleans and None (and sets and bytes, harmless, which the ref reader treats
+    as malformed fields).
+
+    Why not the C unpickler: it cannot be bounded. Its memo is an array indexed by the
+    file's LONG_BINPUT index, so a 9-byte pickle putting at index 2**26 makes it allocate
+    and clear 1 GB (2**31: 32 GB), and nothing counts the objects it builds (64 MB of
+    EMPTY_DICT opcodes are 32M dicts, 6 GB). Here the memo is a dict, and every
+    :data:`_CHECK_EVERY` reads (each opcode is at least one) the objects built so far are
+    counted (``sys.getallocatedblocks``); past the limit the file is refused. Integers
+    outside int64 are never built (:data:`OUT_OF_RANGE`). It is about 4-6x slower than
+    the C unpickler (3-5 s for a 21 MB refs file of 50K refs): the price of a bound.
     """
 
     dispatch: ClassVar[dict[int, Any]] = dict(pickle._Unpickler.dispatch)  # type: ignore[attr-defined]
     for _op in (
-        pickle.GLOBAL,
-        pickle.STACK_GLOBAL,
-        pickle.INST,
-        pickle.OBJ,
         pickle.REDUCE,
         pickle.BUILD,
         pickle.NEWOBJ,
         pickle.NEWOBJ_EX,
-        pickle.EXT1,
-        pickle.EXT2,
-        pickle.EXT4,
         pickle.PERSID,
         pickle.BINPERSID,
         pickle.NEXT_BUFFER,
@@ -192,11 +205,14 @@ class _PlainUnpickler(pickle._Unpickler):  # type: ignore[name-defined]
     ):
         dispatch[_op[0]] = _refused
     del _op
+    dispatch[pickle.EXT1[0]] = _extension(1)
+    dispatch[pickle.EXT2[0]] = _extension(2)
+    dispatch[pickle.EXT4[0]] = _extension(4)
 
     def __init__(self, fh: BinaryIO) -> None:
         super().__init__(_CountingReader(fh), encoding="utf-8", errors="surrogateescape")
 
-    def find_class(self, module: str, name: str) -> Any:  # unreachable: no opcode calls it
+    def find_class(self, module: str, name: str) -> Any:
         raise pickle.UnpicklingError(
             f"the pickle names the Python global {module[:60]}.{name[:60]}, which could run "
             "code; a refs file holds plain containers and scalars only"
