@@ -50,7 +50,7 @@ def built(sources: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="module")
 def bad_built(bad_sources: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("out") / "bad"
-    run_build(IVG, bad_sources, out, progress=False)
+    run_build(IVG, bad_sources, out, progress=False, unknown_evaluation_images="warn")
     return out
 
 
@@ -58,7 +58,13 @@ def bad_built(bad_sources: Path, tmp_path_factory: pytest.TempPathFactory) -> Pa
 def bad_built_full(bad_sources: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """recipes/full.yaml on the bad tree: every source, every planted bad record."""
     out = tmp_path_factory.mktemp("out") / "bad-full"
-    run_build(REPO / "recipes" / "full.yaml", bad_sources, out, progress=False)
+    run_build(
+        REPO / "recipes" / "full.yaml",
+        bad_sources,
+        out,
+        progress=False,
+        unknown_evaluation_images="warn",
+    )
     return out
 
 
@@ -652,8 +658,8 @@ def test_output_does_not_depend_on_where_the_sources_live(
     here, there = tmp_path / "a" / "out", tmp_path / "b" / "out"
     moved = tmp_path / "elsewhere" / "deeper" / "sources"
     shutil.copytree(bad_sources, moved)
-    run_build(IVG, bad_sources, here, progress=False)
-    run_build(IVG, moved, there, progress=False)
+    run_build(IVG, bad_sources, here, progress=False, unknown_evaluation_images="warn")
+    run_build(IVG, moved, there, progress=False, unknown_evaluation_images="warn")
     assert tree_bytes(here) == tree_bytes(there)
     assert str(bad_sources) not in (here / "rejects.jsonl").read_text()
 

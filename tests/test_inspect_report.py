@@ -52,7 +52,13 @@ def full_build(tmp_path_factory: pytest.TempPathFactory, bad_demo_sources: Path)
     """recipes/full.yaml on the demo sources with planted bad records (rejects of ~40
     reasons), per-sample storage."""
     out = tmp_path_factory.mktemp("inspect") / "full"
-    run_build(REPO / "recipes" / "full.yaml", bad_demo_sources, out, progress=False)
+    run_build(
+        REPO / "recipes" / "full.yaml",
+        bad_demo_sources,
+        out,
+        progress=False,
+        unknown_evaluation_images="warn",
+    )
     return out
 
 

@@ -207,7 +207,9 @@ def expected_samples(recipe: Recipe, report: PlanReport) -> dict[tuple[str, str,
 
 def assert_plan_is_the_build(recipe_path: Path, sources: Path, tmp_path: Path) -> PlanReport:
     recipe = load_recipe(recipe_path)
-    report = plan_json("--recipe", str(recipe_path), "--sources", str(sources))
+    # the bad demo tree has a cut gzip member in an evaluation file: its rest is unknown
+    flag = "--allow-unknown-evaluation-images"
+    report = plan_json("--recipe", str(recipe_path), "--sources", str(sources), flag)
     for info in report.sources.values():
         for n in info.splits.values():
             assert n.read == n.rejected + n.excluded + n.available
@@ -215,7 +217,10 @@ def assert_plan_is_the_build(recipe_path: Path, sources: Path, tmp_path: Path) -
     planned = {(c.split, c.source, c.task): c.samples for c in report.samples}
     assert {k: v for k, v in planned.items() if v} == {k: v for k, v in expected.items() if v}
 
-    m = run_build(recipe_path, sources, tmp_path / "built", progress=False).manifest
+    built = run_build(
+        recipe_path, sources, tmp_path / "built", progress=False, unknown_evaluation_images="warn"
+    )
+    m = built.manifest
     built: dict[tuple[str, str, str], int] = {}
     for c in m["counts"]:  # per style; the plan counts per task
         key = (c["split"], c["source"], c["task"])
