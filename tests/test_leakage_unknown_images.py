@@ -341,3 +341,14 @@ def test_coco_instances_val_image_with_a_float_id_keeps_its_photo_out_of_train(
     (reject,) = [r for r in rejects if r["row"] == 0 and r["reason"] == "record_invalid"]
     assert reject["image_id"] == f"coco.{number}"
     assert_llava_record_excluded(tmp_path / "out", number, record_id)
+
+
+def test_an_output_folder_whose_name_is_a_glob_pattern_builds_and_is_checked(
+    demo_sources: Path, tmp_path: Path
+) -> None:
+    """The leakage check and the finalize read the shards' parquet by their exact paths:
+    an --out named ``out 2**30 [x]`` was a polars glob pattern (a traceback)."""
+    out = tmp_path / "out 2**30 [x]"
+    run = cli_build(trimmed_recipe(tmp_path, {"refcoco"}), demo_sources, out)
+    assert run.proc.returncode == 0, run.proc.stderr[-2000:]
+    assert check_outputs(out).manifest["samples"] > 0

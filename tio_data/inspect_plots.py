@@ -151,7 +151,7 @@ def read_distributions(out: Path, manifest: Mapping[str, Any]) -> Distributions:
     if not files:
         empty = Histogram((0.0,), (0,))
         return Distributions(samples, {}, empty, empty, _no_lengths(manifest))
-    lf = pl.scan_parquet([str(f) for f in files])
+    lf = pl.scan_parquet([str(f) for f in files], glob=False)
     images = {
         (r["split"], r["source"]): int(r["images"])
         for r in _collect(

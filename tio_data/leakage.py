@@ -47,7 +47,7 @@ def find_leaks(shard_tables: list[Path], evaluation: EvaluationSet) -> list[str]
     ids = pl.Series(sorted(evaluation.ids), dtype=pl.String).implode()
     hashes = pl.Series(sorted(evaluation.sha256), dtype=pl.String).implode()
     found = (
-        pl.scan_parquet(shard_tables, include_file_paths="shard")
+        pl.scan_parquet(shard_tables, include_file_paths="shard", glob=False)
         .filter(
             pl.col("image_id").is_in(ids)
             | pl.col("image_sha256").is_in(hashes)

@@ -38,7 +38,7 @@ def _image_counts(shard_tables: list[Path]) -> tuple[dict[str, int], int]:
     """Unique global image ids per split and in all, from the shards' parquet (lazily)."""
     if not shard_tables:
         return {}, 0
-    ids = pl.scan_parquet(shard_tables).select("split", "image_id").unique()
+    ids = pl.scan_parquet(shard_tables, glob=False).select("split", "image_id").unique()
     per_split = ids.group_by("split").len().collect()
     unique = ids.select(pl.col("image_id").n_unique()).collect().item()
     return dict(zip(per_split["split"].to_list(), per_split["len"].to_list(), strict=True)), unique
@@ -49,7 +49,7 @@ def _train_by_source(shard_tables: list[Path]) -> dict[str, dict[str, int]]:
     if not shard_tables:
         return {}
     rows = (
-        pl.scan_parquet(shard_tables)
+        pl.scan_parquet(shard_tables, glob=False)
         .group_by("source")
         .agg(
             pl.col("image_id").n_unique().alias("images"),
