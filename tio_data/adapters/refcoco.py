@@ -57,6 +57,7 @@ Reject reasons of this adapter besides the shared ones (box, image, text):
 from __future__ import annotations
 
 import copyreg
+import io
 import itertools
 import json
 import pickle
@@ -132,7 +133,7 @@ class RefsUnreadableError(TioDataError):
 
 
 MAX_REFS_OBJECTS = 6_000_000  # objects one refs file may build (RefCOCO's: about 1.7M)
-_CHECK_EVERY = 4096  # reads of the pickle between two counts of the objects built
+_CHECK_EVERY = 4096  # opcodes between two counts of the objects built
 
 
 class OutOfRange:
@@ -186,10 +187,11 @@ class _PlainUnpickler(pickle._Unpickler):  # type: ignore[name-defined]
     file's LONG_BINPUT index, so a 9-byte pickle putting at index 2**26 makes it allocate
     and clear 1 GB (2**31: 32 GB), and nothing counts the objects it builds (64 MB of
     EMPTY_DICT opcodes are 32M dicts, 6 GB). Here the memo is a dict, and every
-    :data:`_CHECK_EVERY` reads (each opcode is at least one) the objects built so far are
-    counted (``sys.getallocatedblocks``); past the limit the file is refused. Integers
-    outside int64 are never built (:data:`OUT_OF_RANGE`). It is about 4-6x slower than
-    the C unpickler (3-5 s for a 21 MB refs file of 50K refs): the price of a bound.
+    :data:`_CHECK_EVERY` opcodes the objects built so far are counted
+    (``sys.getallocatedblocks``); past the limit the file is refused. Integers outside
+    int64 are never built (:data:`OUT_OF_RANGE`). It is about 4x slower than the C
+    unpickler (3-4 s for a 21 MB refs file of 50K refs, on a quiet core): the price of a
+    bound.
     """
 
     dispatch: ClassVar[dict[int, Any]] = dict(pickle._Unpickler.dispatch)  # type: ignore[attr-defined]
@@ -210,7 +212,38 @@ class _PlainUnpickler(pickle._Unpickler):  # type: ignore[name-defined]
     dispatch[pickle.EXT4[0]] = _extension(4)
 
     def __init__(self, fh: BinaryIO) -> None:
-        super().__init__(_CountingReader(fh), encoding="utf-8", errors="surrogateescape")
+        super().__init__(fh, encoding="utf-8", errors="surrogateescape")
+        self._fh = fh
+
+    def load(self) -> Any:
+        """The stdlib's loop (``pickle._Unpickler.load``), counting the objects built every
+        :data:`_CHECK_EVERY` opcodes."""
+        self._unframer = pickle._Unframer(self._file_read, self._file_readline)  # type: ignore[attr-defined]
+        self.read = self._unframer.read
+        self.readinto = self._unframer.readinto
+        self.readline = self._unframer.readline
+        self.metastack: list[Any] = []
+        self.stack: list[Any] = []
+        self.append = self.stack.append
+        self.proto = 0
+        read, dispatch = self.read, self.dispatch
+        start = sys.getallocatedblocks()
+        ops = 0
+        try:
+            while True:
+                key = read(1)
+                if not key:
+                    raise EOFError
+                dispatch[key[0]](self)
+                ops += 1
+                if ops % _CHECK_EVERY == 0 and sys.getallocatedblocks() - start > MAX_REFS_OBJECTS:
+                    raise RefsUnreadableError(
+                        f"the refs pickle builds more than {MAX_REFS_OBJECTS:,} objects (after "
+                        f"{self._fh.tell():,} bytes); a refs file has about one per word of "
+                        "its sentences (RefCOCO's: 1.7M)"
+                    )
+        except pickle._Stop as stop:  # type: ignore[attr-defined]
+            return stop.value
 
     def find_class(self, module: str, name: str) -> Any:
         raise pickle.UnpicklingError(
@@ -258,39 +291,6 @@ def _text_int(line: bytes, op: bytes) -> int | bool | OutOfRange:
     return value if -(1 << 63) <= value < (1 << 63) else OUT_OF_RANGE
 
 
-class _CountingReader:
-    """The pickle's file as the unpickler reads it: every :data:`_CHECK_EVERY` reads, the
-    objects allocated since loading began are counted (see :class:`_PlainUnpickler`)."""
-
-    def __init__(self, fh: BinaryIO) -> None:
-        self._fh = fh
-        self._reads = 0
-        self._start = sys.getallocatedblocks()
-
-    def _count(self) -> None:
-        self._reads += 1
-        if self._reads % _CHECK_EVERY == 0:
-            built = sys.getallocatedblocks() - self._start
-            if built > MAX_REFS_OBJECTS:
-                raise RefsUnreadableError(
-                    f"the refs pickle builds more than {MAX_REFS_OBJECTS:,} objects (after "
-                    f"{self._fh.tell():,} bytes); a refs file has about one per word of its "
-                    "sentences (RefCOCO's: 1.7M)"
-                )
-
-    def read(self, n: int = -1) -> bytes:
-        self._count()
-        return self._fh.read(n)
-
-    def readinto(self, buffer: Any) -> int:
-        self._count()
-        return self._fh.readinto(buffer)  # type: ignore[attr-defined]
-
-    def readline(self) -> bytes:
-        self._count()
-        return self._fh.readline()
-
-
 # What loading a damaged pickle can raise (seen by fuzzing truncations and flipped bytes).
 _PICKLE_FAILURES = (
     pickle.UnpicklingError,
@@ -318,10 +318,15 @@ def load_refs(path: Path) -> list[Any]:
         fh = open_regular(path, max_bytes=MAX_REFS_BYTES)
     except OSError as exc:
         raise RefsUnreadableError(f"the refs file cannot be opened: {exc.strerror}") from None
-    with fh:
-        refs = _unpickle(fh)
-        if fh.read(1):
-            raise RefsUnreadableError("the refs file has data after the end of its pickle")
+    with fh:  # its size is checked before reading (open_regular): then read at once,
+        data = fh.read(MAX_REFS_BYTES + 1)  # the unpickler's one-byte reads are fastest
+    if len(data) > MAX_REFS_BYTES:  # it grew after the check
+        raise RefsUnreadableError(f"the refs file is larger than the limit {MAX_REFS_BYTES}")
+    stream = io.BytesIO(data)
+    del data
+    refs = _unpickle(stream)
+    if stream.read(1):
+        raise RefsUnreadableError("the refs file has data after the end of its pickle")
     if not isinstance(refs, list):
         raise RefsUnreadableError(f"the refs pickle holds a {type(refs).__name__}, not a list")
     return refs
