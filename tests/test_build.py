@@ -919,7 +919,11 @@ def _one_task_and_many(
     for name, mib in (("one", 64), ("many", part_mib)):
         path = tmp_path / f"{name}.yaml"
         path.write_text(recipe.format(part_mib=mib))
-        manifests.append(run_build(path, sources, tmp_path / name, progress=False).manifest)
+        # the bad tree's cut gzip member leaves an evaluation file's rest unknown: warn
+        built = run_build(
+            path, sources, tmp_path / name, progress=False, unknown_evaluation_images="warn"
+        )
+        manifests.append(built.manifest)
     one, many = manifests
     assert many["sources"] == one["sources"] and many["counts"] == one["counts"]
     names = [

@@ -256,7 +256,7 @@ def test_plan_counts_are_the_builds(
     (rejects of every stage: unreadable lines, cut gzip members, duplicates, images)."""
     report = assert_plan_is_the_build(IVG, request.getfixturevalue(tree), tmp_path)
     assert report.work is None and report.image_check == "header"
-    assert report.recipe.sha256 == load_recipe(IVG).sha256()
+    assert report.recipe.sha256 == load_recipe(IVG, unknown_evaluation_images="warn").sha256()
     assert report.samples_total > 0 and report.splits["train"].samples % 512 == 0
 
 
