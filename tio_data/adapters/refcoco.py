@@ -56,15 +56,20 @@ Reject reasons of this adapter besides the shared ones (box, image, text):
 
 from __future__ import annotations
 
+import copyreg
+import io
+import itertools
 import json
 import pickle
 import re
+import struct
+import sys
 from collections import Counter
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence, Sized
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, ClassVar
 
 from tio_data.adapters import register
 from tio_data.adapters.base import (
@@ -85,7 +90,7 @@ from tio_data.boxes import (
     pixel_xyxy,
 )
 from tio_data.errors import TioDataError
-from tio_data.image_ids import global_image_id
+from tio_data.image_ids import global_image_id, id_in_file_name, lenient_global_id
 from tio_data.json_documents import BadJsonItem, iter_json_items
 from tio_data.readers import BadItem
 from tio_data.safe_io import open_regular
@@ -102,6 +107,7 @@ COCO_IMAGE = "train2014/COCO_train2014_{:012d}.jpg"
 REF_SPLITS = {**SPLIT_ALIASES, "testA": "testA", "testB": "testB", "testC": "testC"}
 TRAIN = "train"
 BOX_AGREEMENT_PX = 0.5  # hub bbox vs its raw_anns box (pixel xyxy), per coordinate
+MAX_ID = 1 << 63  # a COCO id is an int64 (pyarrow, numpy): larger is number_out_of_range
 
 _REFS_RE = re.compile(r"^refs\((unc|umd|google)\)\.p$")
 _HUB_RE = re.compile(r"^(train|validation|valid|val|testA|testB|testC|test)(?=[-_.])")
@@ -126,22 +132,163 @@ class RefsUnreadableError(TioDataError):
     """A refs file that cannot be loaded; the message says why (for its reject)."""
 
 
-class _PlainUnpickler(pickle.Unpickler):
-    """An unpickler that builds plain containers and scalars only.
+MAX_REFS_OBJECTS = 6_000_000  # objects one refs file may build (RefCOCO's: about 1.7M)
+_CHECK_EVERY = 4096  # opcodes between two counts of the objects built
 
-    A pickle runs code by naming a callable (``os.system``, ``builtins.eval``, a class with
-    a ``__reduce__``): every such name, whatever opcode carries it (GLOBAL, STACK_GLOBAL,
-    INST, OBJ, the EXT registry), is resolved through :meth:`find_class`, which refuses all
-    of them; persistent ids are refused by the base class (no ``persistent_load``). What is
-    left are the opcodes that build dicts, lists, tuples, strings, numbers, booleans and
-    None (and sets and bytes, harmless, which the ref reader treats as malformed fields).
+
+class OutOfRange:
+    """What the unpickler gives for an integer outside int64 (a LONG opcode of more than 8
+    bytes, or a text integer of more than 19 digits): never built, so a ref holding one is
+    that ref's ``number_out_of_range`` reject, not the whole file's."""
+
+    def __repr__(self) -> str:
+        return "an integer out of range"
+
+
+OUT_OF_RANGE = OutOfRange()
+
+
+def _refused(self: _PlainUnpickler) -> None:
+    raise pickle.UnpicklingError(
+        "the pickle uses an opcode that calls Python code (a reduce, a build, a persistent "
+        "id or an out-of-band buffer); a refs file holds plain containers and scalars only"
+    )
+
+
+def _extension(size: int) -> Callable[[_PlainUnpickler], None]:
+    """EXT1/2/4: the global a registered extension code names goes to ``find_class``
+    (which refuses it), never through the stdlib's cache of codes already resolved."""
+
+    def load(self: _PlainUnpickler) -> None:
+        code = int.from_bytes(self.read(size), "little")
+        key = copyreg._extension_registry.get(code)  # type: ignore[attr-defined]
+        if key is None:
+            raise pickle.UnpicklingError(f"the pickle uses the unregistered extension code {code}")
+        self.find_class(*key)
+
+    return load
+
+
+class _PlainUnpickler(pickle._Unpickler):  # type: ignore[name-defined]
+    """An unpickler that builds plain containers and scalars only, and at most
+    :data:`MAX_REFS_OBJECTS` objects.
+
+    The Python implementation of the stdlib unpickler (``pickle._Unpickler``) with a
+    dispatch table of its own. A pickle runs code by naming a callable (``os.system``,
+    ``builtins.eval``, a class with a ``__reduce__``) and calling it: every name, whatever
+    opcode carries it (GLOBAL, STACK_GLOBAL, INST, OBJ, EXT1/2/4), goes to
+    :meth:`find_class`, which refuses all of them, and the opcodes that call (REDUCE,
+    BUILD, NEWOBJ, NEWOBJ_EX) or hand objects over (PERSID, BINPERSID, out-of-band
+    buffers) are refused themselves. What is left builds dicts, lists, tuples, strings,
+    numbers, booleans and None (and sets and bytes, harmless, which the ref reader treats
+    as malformed fields).
+
+    Why not the C unpickler: it cannot be bounded. Its memo is an array indexed by the
+    file's LONG_BINPUT index, so a 9-byte pickle putting at index 2**26 makes it allocate
+    and clear 1 GB (2**31: 32 GB), and nothing counts the objects it builds (64 MB of
+    EMPTY_DICT opcodes are 32M dicts, 6 GB). Here the memo is a dict, and every
+    :data:`_CHECK_EVERY` opcodes the objects built so far are counted
+    (``sys.getallocatedblocks``); past the limit the file is refused. Integers outside
+    int64 are never built (:data:`OUT_OF_RANGE`). It is about 4x slower than the C
+    unpickler (3-4 s for a 21 MB refs file of 50K refs, on a quiet core): the price of a
+    bound.
     """
+
+    dispatch: ClassVar[dict[int, Any]] = dict(pickle._Unpickler.dispatch)  # type: ignore[attr-defined]
+    for _op in (
+        pickle.REDUCE,
+        pickle.BUILD,
+        pickle.NEWOBJ,
+        pickle.NEWOBJ_EX,
+        pickle.PERSID,
+        pickle.BINPERSID,
+        pickle.NEXT_BUFFER,
+        pickle.READONLY_BUFFER,
+    ):
+        dispatch[_op[0]] = _refused
+    del _op
+    dispatch[pickle.EXT1[0]] = _extension(1)
+    dispatch[pickle.EXT2[0]] = _extension(2)
+    dispatch[pickle.EXT4[0]] = _extension(4)
+
+    def __init__(self, fh: BinaryIO) -> None:
+        super().__init__(fh, encoding="utf-8", errors="surrogateescape")
+        self._fh = fh
+
+    def load(self) -> Any:
+        """The stdlib's loop (``pickle._Unpickler.load``), counting the objects built every
+        :data:`_CHECK_EVERY` opcodes."""
+        self._unframer = pickle._Unframer(self._file_read, self._file_readline)  # type: ignore[attr-defined]
+        self.read = self._unframer.read
+        self.readinto = self._unframer.readinto
+        self.readline = self._unframer.readline
+        self.metastack: list[Any] = []
+        self.stack: list[Any] = []
+        self.append = self.stack.append
+        self.proto = 0
+        read, dispatch = self.read, self.dispatch
+        start = sys.getallocatedblocks()
+        ops = 0
+        try:
+            while True:
+                key = read(1)
+                if not key:
+                    raise EOFError
+                dispatch[key[0]](self)
+                ops += 1
+                if ops % _CHECK_EVERY == 0 and sys.getallocatedblocks() - start > MAX_REFS_OBJECTS:
+                    raise RefsUnreadableError(
+                        f"the refs pickle builds more than {MAX_REFS_OBJECTS:,} objects (after "
+                        f"{self._fh.tell():,} bytes); a refs file has about one per word of "
+                        "its sentences (RefCOCO's: 1.7M)"
+                    )
+        except pickle._Stop as stop:  # type: ignore[attr-defined]
+            return stop.value
 
     def find_class(self, module: str, name: str) -> Any:
         raise pickle.UnpicklingError(
             f"the pickle names the Python global {module[:60]}.{name[:60]}, which could run "
             "code; a refs file holds plain containers and scalars only"
         )
+
+    def load_long1(self) -> None:
+        n = self.read(1)[0]
+        self.append(_long(self.read(n)))
+
+    def load_long4(self) -> None:
+        (n,) = struct.unpack("<i", self.read(4))
+        if n < 0:
+            raise pickle.UnpicklingError("LONG pickle has negative byte count")
+        self.append(_long(self.read(n)))
+
+    def load_int(self) -> None:
+        self.append(_text_int(self.readline(), pickle.INT))
+
+    def load_long(self) -> None:
+        self.append(_text_int(self.readline(), pickle.LONG))
+
+    dispatch[pickle.LONG1[0]] = load_long1
+    dispatch[pickle.LONG4[0]] = load_long4
+    dispatch[pickle.INT[0]] = load_int
+    dispatch[pickle.LONG[0]] = load_long
+
+
+def _long(data: bytes) -> int | OutOfRange:
+    """A LONG1/LONG4 integer: int64 at most (8 bytes), else :data:`OUT_OF_RANGE`."""
+    if len(data) > 8:
+        return OUT_OF_RANGE
+    return int.from_bytes(data, "little", signed=True)
+
+
+def _text_int(line: bytes, op: bytes) -> int | bool | OutOfRange:
+    """An INT/LONG text integer (protocol 0), its digits counted before it is built."""
+    text = line.strip().rstrip(b"L")
+    if op == pickle.INT and text in (b"00", b"01"):
+        return text == b"01"
+    if len(text.lstrip(b"+-")) > 19:
+        return OUT_OF_RANGE
+    value = int(text)
+    return value if -(1 << 63) <= value < (1 << 63) else OUT_OF_RANGE
 
 
 # What loading a damaged pickle can raise (seen by fuzzing truncations and flipped bytes).
@@ -156,6 +303,7 @@ _PICKLE_FAILURES = (
     OverflowError,
     MemoryError,
     RecursionError,
+    struct.error,  # a truncated opcode argument
 )
 
 
@@ -170,10 +318,15 @@ def load_refs(path: Path) -> list[Any]:
         fh = open_regular(path, max_bytes=MAX_REFS_BYTES)
     except OSError as exc:
         raise RefsUnreadableError(f"the refs file cannot be opened: {exc.strerror}") from None
-    with fh:
-        refs = _unpickle(fh)
-        if fh.read(1):
-            raise RefsUnreadableError("the refs file has data after the end of its pickle")
+    with fh:  # its size is checked before reading (open_regular): then read at once,
+        data = fh.read(MAX_REFS_BYTES + 1)  # the unpickler's one-byte reads are fastest
+    if len(data) > MAX_REFS_BYTES:  # it grew after the check
+        raise RefsUnreadableError(f"the refs file is larger than the limit {MAX_REFS_BYTES}")
+    stream = io.BytesIO(data)
+    del data
+    refs = _unpickle(stream)
+    if stream.read(1):
+        raise RefsUnreadableError("the refs file has data after the end of its pickle")
     if not isinstance(refs, list):
         raise RefsUnreadableError(f"the refs pickle holds a {type(refs).__name__}, not a list")
     return refs
@@ -181,7 +334,7 @@ def load_refs(path: Path) -> list[Any]:
 
 def _unpickle(fh: BinaryIO) -> Any:
     try:
-        return _PlainUnpickler(fh, encoding="utf-8", errors="surrogateescape").load()
+        return _PlainUnpickler(fh).load()
     except _PICKLE_FAILURES as exc:
         message = str(exc).split("\n", 1)[0][:200]
         raise RefsUnreadableError(
@@ -318,6 +471,8 @@ def _int_id(value: object, what: str) -> int:
     """A COCO id (ann_id, image_id, category_id): a non-negative integer."""
     if not _is_int(value) or value < 0:  # type: ignore[operator]
         raise RecordError("record_invalid", f"{what} must be a non-negative integer")
+    if value >= MAX_ID:  # type: ignore[operator]
+        raise RecordError("number_out_of_range", f"{what} is beyond int64")
     return int(value)  # type: ignore[arg-type]
 
 
@@ -422,7 +577,7 @@ class RefCocoAdapter(Adapter):
                 _raw_ref_id(ref),
                 partial(self._from_refer, ref, coco, f, ctx, prov),
                 ctx,
-                peek=partial(self._image_peek, ref),
+                peek=partial(self._image_peek, ref, coco),
             )
 
     def _from_refer(
@@ -430,6 +585,7 @@ class RefCocoAdapter(Adapter):
     ) -> ReferringExpression:
         if not isinstance(ref, dict):
             raise RecordError("record_invalid", f"a ref must be a dict, got {type(ref).__name__}")
+        check_ref_bounds(ref, max_text_bytes=ctx.limits.max_record_bytes)
         if ref_split(ref) is None:
             raise RecordError(
                 "split_invalid",
@@ -481,6 +637,7 @@ class RefCocoAdapter(Adapter):
     def _from_hub(
         self, row: dict[str, Any], f: InputFile, ctx: ReadContext, prov: Provenance
     ) -> ReferringExpression:
+        check_ref_bounds(row, max_text_bytes=ctx.limits.max_record_bytes)
         if ref_split(row) != f.split:
             raise RecordError(
                 "split_inconsistent",
@@ -519,12 +676,24 @@ class RefCocoAdapter(Adapter):
     def _image_path(self, image_id: int) -> Path:
         return self.image_file(COCO_IMAGE.format(image_id))
 
-    def _image_peek(self, ref: object) -> ImagePeek:
-        raw = ref.get("image_id") if isinstance(ref, dict) else None
-        return ImagePeek.of(
-            lambda: global_image_id("coco", raw),
-            lambda: self._image_path(_int_id(raw, "image_id")),
+    def _image_peek(self, ref: object, coco: CocoTables | None = None) -> ImagePeek:
+        """The image of a rejected ref, known any way it can be: its ``image_id`` read
+        leniently (``900000589.0`` is image 900000589), else its annotation's image
+        (``ann_id`` in ``instances.json``, or a hub row's ``raw_anns``/``raw_image_info``),
+        else its ``file_name``; the path (for the content hash) from the id found."""
+        get = ref.get if isinstance(ref, dict) else (lambda key: None)
+        peek = ImagePeek.of(
+            [
+                lambda: lenient_global_id("coco", get("image_id")),
+                lambda: _annotation_image(get("ann_id"), coco, get("raw_anns")),
+                lambda: lenient_global_id("coco", _json_object(get("raw_image_info"), "")["id"]),
+                lambda: id_in_file_name("coco", get("file_name")),
+            ]
         )
+        if peek.global_id is None:
+            return peek
+        number = int(peek.global_id.partition(".")[2])
+        return ImagePeek.of(lambda: peek.global_id or "", lambda: self._image_path(number))
 
     def _record(
         self,
@@ -570,6 +739,49 @@ class RefCocoAdapter(Adapter):
         )
 
 
+MAX_REF_VALUES = 100_000  # values (containers, strings, numbers) in one ref; a real one: ~60
+
+
+def check_ref_bounds(ref: dict[str, Any], *, max_text_bytes: int) -> None:
+    """What one ref of a pickle may hold, checked before any of it is used: at most
+    :data:`MAX_REF_VALUES` values, counted as they are reached (a value the pickle's memo
+    shares is counted each time, so one sentence referenced 3M times, a 6 MB pickle, is
+    refused without being walked: a list's length is counted before its items, and a ref
+    that contains itself ends at the bound too); strings of at most ``max_text_bytes``
+    characters together (``limits.max_record_bytes``, as for a line of the other sources);
+    every integer an int64 (a ref id of 10**5000 would not even print)."""
+    stack: list[object] = [ref]
+    values = 0
+    text = 0
+    while stack:
+        value = stack.pop()
+        if value is OUT_OF_RANGE or (
+            _is_int(value) and not -MAX_ID <= value < MAX_ID  # type: ignore[operator]
+        ):
+            raise RecordError("number_out_of_range", "the ref holds an integer beyond int64")
+        if isinstance(value, str | bytes):
+            text += len(value)
+            if text > max_text_bytes:
+                raise RecordError(
+                    "record_too_large",
+                    f"the ref's strings hold more than {max_text_bytes:,} characters",
+                )
+            continue
+        if isinstance(value, dict):
+            items: Sized = value
+            children: Iterable[object] = itertools.chain(value.keys(), value.values())
+        elif isinstance(value, list | tuple | set | frozenset):
+            items = children = value
+        else:
+            continue
+        values += 2 * len(items) if isinstance(value, dict) else len(items)
+        if values > MAX_REF_VALUES:
+            raise RecordError(
+                "record_too_large", f"the ref holds more than {MAX_REF_VALUES:,} values"
+            )
+        stack.extend(children)
+
+
 def _hub_split(path: Path) -> str:
     m = _HUB_RE.match(path.name)
     if m is None:
@@ -591,8 +803,33 @@ def _shown(value: object) -> str:
 
 
 def _ids_of(refs: list[tuple[int, Any]], key: str) -> set[int]:
-    """The integer ids the refs give under ``key`` (others are rejected per ref)."""
-    return {r[key] for _, r in refs if isinstance(r, dict) and _is_int(r.get(key))}
+    """The ids the refs give under ``key``, read leniently (a ref with a float id is
+    rejected, but its annotation still tells its image: see ``_image_peek``)."""
+    ids = (_lenient_int(r.get(key)) for _, r in refs if isinstance(r, dict))
+    return {i for i in ids if i is not None}
+
+
+def _lenient_int(value: object) -> int | None:
+    """An id as a rejected record may give it: an integer, or a whole float; else None."""
+    if _is_int(value) and 0 <= value < MAX_ID:  # type: ignore[operator]
+        return int(value)  # type: ignore[arg-type]
+    if isinstance(value, float) and value.is_integer() and 0 <= value < MAX_ID:
+        return int(value)
+    return None
+
+
+def _annotation_image(ann_id: object, coco: CocoTables | None, raw_anns: object) -> str:
+    """The global image id of a ref's annotation: from ``instances.json`` (the refer
+    layout) or from a hub row's ``raw_anns``. Raises when it cannot be known."""
+    key = _lenient_int(ann_id)
+    if coco is not None:
+        if key is None:
+            raise RecordError("record_invalid", "no annotation id")
+        return lenient_global_id("coco", coco.annotations[key]["image_id"])
+    value = _json(raw_anns, "raw_anns")
+    if isinstance(value, list):
+        value = next(a for a in value if isinstance(a, dict) and _lenient_int(a.get("id")) == key)
+    return lenient_global_id("coco", value["image_id"])
 
 
 def _expressions(sentences: object, counters: Counter[str]) -> list[str]:
