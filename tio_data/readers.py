@@ -506,6 +506,9 @@ def _convert(batch: pa.RecordBatch, first_row: int) -> Iterator[ParquetRow | Bad
     for i in range(batch.num_rows):  # find the rows that fail, keep the others
         try:
             (value,) = batch.slice(i, 1).to_pylist()
+        except UnicodeDecodeError:  # a string column's bytes that are not UTF-8
+            yield BadItem("utf8_invalid", "a string value is not valid UTF-8", row=first_row + i)
+            continue
         except (OverflowError, ValueError, pa.ArrowException) as exc:
             detail = f"the row has a value Python cannot represent ({type(exc).__name__})"
             yield BadItem("record_invalid", detail, row=first_row + i)
@@ -547,9 +550,11 @@ def iter_parquet_rows(
     estimated size (see :func:`_value_sizes`, taken from the Arrow data before the row is
     converted to Python) exceeds ``max_row_bytes``, the next rows being read on;
     ``record_invalid`` for a row with a value Python cannot represent (a timestamp out of
-    ``datetime``'s range); ``file_unreadable`` at row 0 for a file that cannot be opened
-    or is not a regular file, or at the first row not read when the file turns out to be
-    truncated or corrupt (nothing more is read).
+    ``datetime``'s range); ``utf8_invalid`` for a row with a string that is not UTF-8 (the
+    parquet writer does not check); ``file_unreadable`` at row 0 for a file that cannot be
+    opened, is not a regular file or has no readable footer, or at the first row not read
+    of a row group with a corrupt page (the rest of that group is one item; the next row
+    groups are read on).
 
     Memory: one decoded batch of ``batch_size`` rows, so about ``batch_size *
     max_row_bytes`` when every row is just under the limit, plus the Python values of
@@ -563,15 +568,44 @@ def iter_parquet_rows(
     except OSError as exc:  # missing, not a regular file, permission...
         yield BadItem("file_unreadable", _open_failure(path, exc), row=0)
         return
-    row = 0
     with fh:
         try:
             pf = pq.ParquetFile(fh, buffer_size=_READ_CHUNK)
-            for batch in pf.iter_batches(batch_size=batch_size, columns=columns):
-                yield from _batch_rows(batch, row, max_row_bytes)
-                row += batch.num_rows
-        # ArrowInvalid (not parquet, truncated, corrupt metadata or pages), ArrowIOError /
-        # OSError (the read itself failed); both mean the rest of the file is unreadable
+            groups = [pf.metadata.row_group(g).num_rows for g in range(pf.num_row_groups)]
+        # ArrowInvalid (not parquet, truncated, corrupt footer), ArrowIOError / OSError (the
+        # read itself failed): nothing of the file can be read
         except (pa.ArrowException, OSError) as exc:
             detail = f"parquet file cannot be read: {type(exc).__name__}: {exc}"
-            yield BadItem("file_unreadable", detail, row=row)
+            yield BadItem("file_unreadable", detail, row=0)
+            return
+        row = 0
+        for g, n_rows in enumerate(groups):
+            yield from _row_group_rows(pf, g, row, n_rows, columns, batch_size, max_row_bytes)
+            row += n_rows
+
+
+def _row_group_rows(
+    pf: pq.ParquetFile,
+    group: int,
+    first_row: int,
+    n_rows: int,
+    columns: list[str] | None,
+    batch_size: int,
+    max_row_bytes: int,
+) -> Iterator[ParquetRow | BadItem]:
+    """The rows of one row group. Pages are checked as they are decoded, so a corrupt page
+    makes the unread rest of its row group one ``file_unreadable`` item (at its first row
+    not read); the next row group, whose column chunks the footer locates on their own,
+    is read on: one damaged group does not lose the file."""
+    row = first_row
+    try:
+        for batch in pf.iter_batches(batch_size=batch_size, row_groups=[group], columns=columns):
+            yield from _batch_rows(batch, row, max_row_bytes)
+            row += batch.num_rows
+    except (pa.ArrowException, OSError) as exc:
+        last = first_row + n_rows - 1
+        detail = (
+            f"parquet row group {group} (rows {row}..{last}) cannot be read: "
+            f"{type(exc).__name__}: {exc}"
+        )
+        yield BadItem("file_unreadable", detail, row=row)

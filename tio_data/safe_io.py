@@ -65,6 +65,9 @@ def _kind(mode: int) -> str:
     return "not a regular file"
 
 
+file_kind = _kind  # what a non-regular file is, for messages ("a FIFO", "a directory", ...)
+
+
 def confine(
     base: Path, relative: str, roots: Sequence[Path], *, roots_resolved: bool = False
 ) -> Path:

@@ -33,6 +33,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import os
 import re
 import tarfile
 from collections import Counter
@@ -41,6 +42,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import polars as pl
+import pyarrow as pa
 import pyarrow.parquet as pq
 from PIL import Image
 from pydantic import ValidationError
@@ -54,18 +57,30 @@ from tio_data.boxes import (
     parse_tokens,
     validate_pixel_box,
 )
+from tio_data.build_folder import (
+    MAX_JSON_MEMBER_BYTES,
+    BuildFolderError,
+    build_file_problem,
+    image_header_problem,
+    load_build_manifest,
+    member_problem,
+    open_build_file,
+    read_build_text,
+    read_member,
+)
+from tio_data.dataset_card import wids_index_name
 from tio_data.errors import UnknownNameError
-from tio_data.export import ExportManifest, format_info
-from tio_data.files import sha256_file
+from tio_data.export import format_info
 from tio_data.grouped import GROUP_KEY_RE
 from tio_data.images import sniff_format
 from tio_data.leakage import EvaluationSet, find_leaks
-from tio_data.manifest import Manifest
 from tio_data.pipeline.stages import SHARD_META_SCHEMA, ShardStats
 from tio_data.schema import ExportedImageGroup, ExportedSample, ImageGroup, Sample, SampleImage
 from tio_data.shards import SAMPLE_EXTENSIONS
 
 MAX_PROBLEMS_PER_SHARD = 20
+MAX_SIDE_FILE_BYTES = 256 << 20  # stats.json, a wids index, evaluation_images.json
+_JSON_ERRORS = (ValueError, RecursionError)  # JSONDecodeError, UnicodeDecodeError, 4300 digits
 _REGION_RE = re.compile(r"region: (<bin_\d+> <bin_\d+> <bin_\d+> <bin_\d+>)")
 # TiO's source text: " \n#instruction: ...\n#context: \"...\"" and optionally "\n#region: ..."
 _SRC_RE = re.compile(r'^ \n#instruction: [^\n]*\n#context: "[^\n]*"(\n#region: [^\n]*)?$')
@@ -147,8 +162,12 @@ class _ImageVerdicts:
 
     @staticmethod
     def _judge(jpeg: bytes) -> tuple[int, int] | str:
+        """Its header is checked before any pixel is decoded: a JPEG claiming more pixels
+        than a build stores is a problem, never a decode."""
         if sniff_format(jpeg[:16]) != "JPEG":
             return "image is not JPEG data"
+        if (problem := image_header_problem(jpeg)) is not None:
+            return problem
         try:
             return decode_size(jpeg)
         except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as exc:
@@ -210,6 +229,8 @@ def _check_structure(where: str, sample: Sample, report: ValidationReport) -> No
 def _check_texts(where: str, sample: Sample, report: ValidationReport) -> None:
     for text_name in ("src_text", "tgt_text"):
         text = getattr(sample, text_name)
+        if not text.isascii() and _has_lone_surrogate(text):
+            report.add(where, f"{text_name} has a lone surrogate (a build rejects it)")
         # Every location token must belong to a well-formed "region: " group of four.
         for group in _REGION_RE.findall(text):
             try:
@@ -220,6 +241,14 @@ def _check_texts(where: str, sample: Sample, report: ValidationReport) -> None:
             report.add(where, f"{text_name} has location tokens outside a 'region: ' group")
         if text != text.lower():
             report.add(where, f"{text_name} is not lower-cased")
+
+
+def _has_lone_surrogate(text: str) -> bool:
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        return True
+    return False
 
 
 def _check_exported_texts(
@@ -441,8 +470,8 @@ def _check_item(build: _Build, shard: _Shard, key: str, files: dict[str, bytes])
         return
     try:
         raw = json.loads(files["json"])
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        report.add(where, f"json does not parse: {exc}")
+    except _JSON_ERRORS as exc:
+        report.add(where, f"json does not parse: {str(exc)[:200]}")
         shard.rows_known = False
         shard.count_known = shard.count_known and build.storage == "per_sample"
         shard.samples += 1
@@ -462,31 +491,37 @@ def _count_item(shard: _Shard, files: dict[str, bytes]) -> None:
     """Past the problem limit, items are only counted."""
     try:
         raw = json.loads(files.get("json", b"null"))
-    except (json.JSONDecodeError, UnicodeDecodeError):
+    except _JSON_ERRORS:
         raw = None
     samples = raw.get("samples") if isinstance(raw, dict) else None
     shard.samples += len(samples) if isinstance(samples, list) else 1
     shard.items += 1
 
 
-def _tar_items(path: Path, report: ValidationReport) -> Iterator[tuple[str, dict[str, bytes]]]:
+def _tar_items(
+    fh: io.BufferedReader, name: str, report: ValidationReport
+) -> Iterator[tuple[str, dict[str, bytes]]]:
     """The shard's items, streamed: consecutive members of one key (as WebDataset reads
-    them), one item in memory at a time."""
+    them), one item in memory at a time. A member a build does not write (a link, a
+    ``../`` or absolute name, another extension, a size no stored image or JSON has) is
+    reported from its header and never read."""
     key: str | None = None
     files: dict[str, bytes] = {}
-    with tarfile.open(path, "r") as tar:
+    with tarfile.open(fileobj=fh, mode="r:") as tar:
         for m in tar:
             name_key, _, ext = m.name.partition(".")
-            if not m.isfile() or ext not in SAMPLE_EXTENSIONS or "/" in m.name:
-                report.add(path.name, f"unexpected member {m.name!r}")
+            limit = MAX_JSON_MEMBER_BYTES if ext == "json" else None
+            problem = member_problem(m) if limit is None else member_problem(m, max_bytes=limit)
+            if problem is not None:
+                report.add(name, f"unexpected {problem}")
                 continue
             if name_key != key:
                 if key is not None:
                     yield key, files
                 key, files = name_key, {}
             if ext in files:
-                report.add(f"{path.name}:{name_key}", f"member {m.name!r} appears twice")
-            files[ext] = tar.extractfile(m).read()  # type: ignore[union-attr]
+                report.add(f"{name}:{name_key}", f"member {m.name!r} appears twice")
+            files[ext] = read_member(tar, m)
     if key is not None:
         yield key, files
 
@@ -494,13 +529,17 @@ def _tar_items(path: Path, report: ValidationReport) -> Iterator[tuple[str, dict
 def _check_stats(build: _Build, out: Path, shard: _Shard) -> None:
     report, entry = build.report, shard.entry
     path = out / Path(shard.name).with_suffix(".stats.json").name
-    if not path.exists():
-        report.add(path.name, "missing")
+    if (problem := build_file_problem(out, path.name)) is not None:
+        report.add(path.name, problem)
         return
     try:
-        stats = ShardStats.model_validate(json.loads(path.read_text(encoding="utf-8")))
-    except (json.JSONDecodeError, UnicodeDecodeError, ValidationError) as exc:
-        report.add(path.name, f"does not match the shard stats schema: {exc}")
+        text = read_build_text(out, path.name, max_bytes=MAX_SIDE_FILE_BYTES)
+        stats = ShardStats.model_validate(json.loads(text))
+    except BuildFolderError as exc:
+        report.add(path.name, str(exc))
+        return
+    except (*_JSON_ERRORS, ValidationError) as exc:
+        report.add(path.name, f"does not match the shard stats schema: {str(exc)[:300]}")
         return
     if (stats.shard, stats.split) != (entry["name"], entry["split"]):
         report.add(path.name, f"is the stats of {stats.shard} ({stats.split})")
@@ -518,13 +557,22 @@ def _check_parquet(build: _Build, out: Path, shard: _Shard) -> None:
     """One row per sample, the samples in shard order (a group's samples expanded)."""
     report = build.report
     path = out / Path(shard.name).with_suffix(".parquet").name
-    if not path.exists():
-        report.add(path.name, "missing")
+    if (problem := build_file_problem(out, path.name)) is not None:
+        report.add(path.name, problem)
         return
     try:
-        table = pq.read_table(path)
-    except (OSError, ValueError) as exc:
-        report.add(path.name, f"not a readable parquet file: {exc}")
+        with open_build_file(out, path.name) as fh:
+            pf = pq.ParquetFile(fh)
+            if pf.metadata.num_rows != shard.samples and shard.count_known:
+                rows = pf.metadata.num_rows
+                report.add(path.name, f"{rows} rows, the shard holds {shard.samples} samples")
+                return
+            table = pf.read()
+    except BuildFolderError as exc:
+        report.add(path.name, str(exc))
+        return
+    except (OSError, ValueError, pa.ArrowException) as exc:
+        report.add(path.name, f"not a readable parquet file: {str(exc)[:300]}")
         return
     extra = ["box_format"] if build.fmt is not None else []  # an export's column
     names = [*SHARD_META_SCHEMA.names, *extra]
@@ -557,15 +605,38 @@ def _check_parquet(build: _Build, out: Path, shard: _Shard) -> None:
 def _check_shard(build: _Build, out: Path, entry: dict[str, Any]) -> int:
     report = build.report
     path = out / entry["name"]
-    if path.stat().st_size != entry["bytes"]:
-        report.add(path.name, f"size {path.stat().st_size} != manifest {entry['bytes']}")
-    if sha256_file(path) != entry["sha256"]:
-        report.add(path.name, "sha256 does not match the manifest")
+    try:
+        fh = open_build_file(out, entry["name"])
+    except (BuildFolderError, OSError) as exc:
+        report.add(path.name, str(exc))
+        return 0
+    with fh:
+        size = os.fstat(fh.fileno()).st_size
+        if size != entry["bytes"]:
+            report.add(path.name, f"size {size} != manifest {entry['bytes']}")
+        if _sha256(fh) != entry["sha256"]:
+            report.add(path.name, "sha256 does not match the manifest")
+        fh.seek(0)
+        return _check_shard_items(build, out, fh, entry)
+
+
+def _sha256(fh: io.BufferedReader) -> str:
+    h = hashlib.sha256()
+    while chunk := fh.read(1 << 20):
+        h.update(chunk)
+    return h.hexdigest()
+
+
+def _check_shard_items(
+    build: _Build, out: Path, fh: io.BufferedReader, entry: dict[str, Any]
+) -> int:
+    report = build.report
+    path = out / entry["name"]
     shard = _Shard(entry)
     first_problem = len(report.problems)
     checking = True
     try:
-        for key, files in _tar_items(path, report):
+        for key, files in _tar_items(fh, path.name, report):
             if checking and len(report.problems) - first_problem >= MAX_PROBLEMS_PER_SHARD:
                 report.add(path.name, "too many problems, stopped checking this shard")
                 checking = shard.rows_known = False
@@ -574,7 +645,7 @@ def _check_shard(build: _Build, out: Path, entry: dict[str, Any]) -> int:
             else:
                 _count_item(shard, files)
     except tarfile.TarError as exc:
-        report.add(path.name, f"not a readable tar: {exc}")
+        report.add(path.name, f"not a readable tar: {str(exc)[:200]}")
         return 0
     if shard.count_known and shard.samples != entry["samples"]:
         report.add(path.name, f"{shard.samples} samples, manifest says {entry['samples']}")
@@ -586,30 +657,32 @@ def _check_shard(build: _Build, out: Path, entry: dict[str, Any]) -> int:
 def _evaluation_set(
     out: Path, name: str, sha256: str | None, report: ValidationReport
 ) -> EvaluationSet | None:
-    path = out / name
-    if not path.exists():
-        report.add(path.name, "missing: the training split cannot be checked for leakage")
+    if (problem := build_file_problem(out, name)) is not None:
+        report.add(name, f"{problem}: the training split cannot be checked for leakage")
         return None
-    if sha256_file(path) != sha256:
-        report.add(path.name, "sha256 does not match the manifest")
+    try:
+        text = read_build_text(out, name, max_bytes=MAX_SIDE_FILE_BYTES)
+    except BuildFolderError as exc:
+        report.add(name, str(exc))
         return None
-    return EvaluationSet.read(path)
+    if hashlib.sha256(text.encode("utf-8")).hexdigest() != sha256:
+        report.add(name, "sha256 does not match the manifest")
+        return None
+    try:
+        data = json.loads(text)
+        return EvaluationSet(frozenset(data["image_ids"]), frozenset(data["sha256"]))
+    except (*_JSON_ERRORS, KeyError, TypeError) as exc:
+        report.add(name, f"not an evaluation image list: {type(exc).__name__}")
+        return None
 
 
 def _read_manifest(out: Path, report: ValidationReport) -> dict[str, Any] | None:
     """The folder's manifest, checked against its schema (a build's or an export's)."""
-    manifest_path = out / "manifest.json"
-    if not manifest_path.exists():
-        report.add(str(out), "no manifest.json: not a finished tio-data build")
-        return None
     try:
-        manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
-        is_export = isinstance(manifest, dict) and manifest.get("kind") == "export"
-        (ExportManifest if is_export else Manifest).model_validate(manifest)
-    except (json.JSONDecodeError, ValidationError) as exc:
-        report.add("manifest.json", f"does not match the manifest schema: {exc}")
+        return load_build_manifest(out)
+    except BuildFolderError as exc:
+        report.add("manifest.json", str(exc))
         return None
-    return manifest
 
 
 def _setup(out: Path, manifest: dict[str, Any], report: ValidationReport) -> _Build | None:
@@ -635,10 +708,14 @@ def _setup(out: Path, manifest: dict[str, Any], report: ValidationReport) -> _Bu
         return None
     side = manifest["side_files"]
     for file_name, sha256 in side.items():
-        if file_name != "evaluation_images.json" and (
-            not (out / file_name).is_file() or sha256_file(out / file_name) != sha256
-        ):
-            report.add(file_name, "missing, or not the bytes the manifest hashed")
+        if file_name == "evaluation_images.json":
+            continue
+        problem = build_file_problem(out, file_name)
+        if problem is None:
+            with open_build_file(out, file_name) as fh:
+                problem = None if _sha256(fh) == sha256 else "not the bytes the manifest hashed"
+        if problem is not None:
+            report.add(file_name, problem)
     file_name = "evaluation_images.json"
     evaluation = _evaluation_set(out, file_name, side.get(file_name), report)
     train_split = manifest["source"]["train_split"]
@@ -660,8 +737,8 @@ def validate_build(out: Path) -> ValidationReport:
         report.add(name, "shard on disk is not in the manifest (left by an unfinished build?)")
     samples_by_split: Counter[str] = Counter()
     for entry in manifest["shards"]:
-        if not (out / entry["name"]).exists():
-            report.add(entry["name"], "listed in the manifest but missing")
+        if (problem := build_file_problem(out, entry["name"])) is not None:
+            report.add(entry["name"], f"listed in the manifest: {problem}")
             continue
         n = _check_shard(build, out, entry)
         report.shards += 1
@@ -680,11 +757,45 @@ def validate_build(out: Path) -> ValidationReport:
             for e in manifest["shards"]
             if e["split"] == build.train_split
         ]
-        for leak in find_leaks([t for t in tables if t.exists()], build.evaluation):
+        readable = [t for t in tables if build_file_problem(out, t.name) is None]
+        try:
+            leaks = find_leaks(readable, build.evaluation)
+        except (OSError, pl.exceptions.PolarsError) as exc:  # a parquet reported above
+            leaks = []
+            report.add("leakage (shard parquet)", f"cannot be read: {str(exc)[:200]}")
+        for leak in leaks:
             report.add("leakage (shard parquet)", leak)
+    _check_wids_indexes(out, manifest, report)
     if build.fmt is None:
         _check_build_totals(out, manifest, build)
     return report
+
+
+def _check_wids_indexes(out: Path, manifest: dict[str, Any], report: ValidationReport) -> None:
+    """Each split's wids index lists exactly the split's shards (plain names of this
+    folder) with their tar items: an index pointing elsewhere would make a loader read
+    files the build never wrote."""
+    for split in sorted({e["split"] for e in manifest["shards"]}):
+        name = wids_index_name(split)
+        if name not in manifest["files"]:
+            continue
+        if (problem := build_file_problem(out, name)) is not None:
+            report.add(name, problem)
+            continue
+        expected = sorted(
+            (e["name"], e["items"]) for e in manifest["shards"] if e["split"] == split
+        )
+        try:
+            index = json.loads(read_build_text(out, name, max_bytes=MAX_SIDE_FILE_BYTES))
+            found = sorted((s["url"], s["nsamples"]) for s in index["shardlist"])
+        except BuildFolderError as exc:
+            report.add(name, str(exc))
+            continue
+        except (*_JSON_ERRORS, KeyError, TypeError) as exc:
+            report.add(name, f"not a wids index: {type(exc).__name__}")
+            continue
+        if found != expected:
+            report.add(name, "its shards are not the split's shards of the manifest")
 
 
 def _check_build_totals(out: Path, manifest: dict[str, Any], build: _Build) -> None:
@@ -702,8 +813,12 @@ def _check_build_totals(out: Path, manifest: dict[str, Any], build: _Build) -> N
         parts = rec["rejected"] + rec["excluded"] + rec["not_drawn"] + rec["used"]
         if parts != rec["read"]:
             report.add(f"source {source}", f"records do not add up: {rec}")
-    rejects = out / "rejects.jsonl"
-    if not rejects.exists():
-        report.add("rejects.jsonl", "missing")
-    elif sum(1 for _ in rejects.open(encoding="utf-8")) != manifest["rejects"]["lines"]:
+    if (problem := build_file_problem(out, "rejects.jsonl")) is not None:
+        report.add("rejects.jsonl", problem)
+        return
+    lines = 0
+    with open_build_file(out, "rejects.jsonl") as fh:  # counted in chunks: a line may be huge
+        while chunk := fh.read(1 << 20):
+            lines += chunk.count(b"\n")
+    if lines != manifest["rejects"]["lines"]:
         report.add("rejects.jsonl", "line count differs from the manifest")
