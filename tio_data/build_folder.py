@@ -202,16 +202,19 @@ def _check_names(path: Path, manifest: dict[str, Any]) -> None:
             raise BuildFolderError(f"{path}: files.{i}: {problem}")
 
 
-def member_problem(member: tarfile.TarInfo, *, max_bytes: int = MAX_MEMBER_BYTES) -> str | None:
+def member_problem(member: tarfile.TarInfo) -> str | None:
     """Why a shard's member is not one a build writes (checked from its header alone,
-    before its data is read), or None."""
+    before its data is read), or None. A JSON member is at most
+    :data:`MAX_JSON_MEMBER_BYTES` (it is parsed whole), an image :data:`MAX_MEMBER_BYTES`."""
     if not member.isreg():
         kind = "a symlink" if member.issym() else "a hardlink" if member.islnk() else "not a file"
         return f"member {member.name!a} is {kind}"
     if member.sparse is not None or member.type == tarfile.GNUTYPE_SPARSE:
         return f"member {member.name!a} is a sparse file"
-    if MEMBER_RE.match(member.name) is None:
+    found = MEMBER_RE.match(member.name)
+    if found is None:
         return f"member {member.name!a} is not named {{key}}.jpg or {{key}}.json"
+    max_bytes = MAX_JSON_MEMBER_BYTES if found["ext"] == "json" else MAX_MEMBER_BYTES
     if member.size > max_bytes:
         return f"member {member.name!a} is {member.size} bytes, more than {max_bytes}"
     return None

@@ -398,13 +398,9 @@ def summary(out: Annotated[Path, typer.Argument(help="A build output folder.")])
 
     Example: tio-data summary demo/out
     """
-    import json
+    from tio_data.build_folder import load_build_manifest
 
-    path = out / "manifest.json"
-    if not path.exists():
-        err_console.print(f"[bold red]error:[/] no manifest.json in {out}")
-        raise typer.Exit(2)
-    print_summary(json.loads(path.read_text(encoding="utf-8")), mixing=True)
+    print_summary(_run(lambda: load_build_manifest(out, export=False)), mixing=True)
 
 
 @app.command()

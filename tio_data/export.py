@@ -70,6 +70,15 @@ from tio_data.boxes import (
     get_box_format,
     normalized_to_pixel,
 )
+from tio_data.build_folder import (
+    MAX_JSON_MEMBER_BYTES,
+    build_file_problem,
+    load_build_manifest,
+    member_problem,
+    open_build_file,
+    read_build_text,
+    read_member,
+)
 from tio_data.dataset_card import hub_file_names, write_hub_files
 from tio_data.errors import TioDataError
 from tio_data.files import dumps, read_json, sha256_file, tmp_path, write_json
@@ -82,6 +91,7 @@ from tio_data.pipeline.outdir import (
     remove_work,
     survey,
 )
+from tio_data.pipeline.stages import SHARD_META_SCHEMA, ShardStats
 from tio_data.pipeline.workdir import WorkDir
 from tio_data.shards import ShardWriter
 
@@ -271,11 +281,10 @@ def _items(tar: tarfile.TarFile, shard: str) -> Iterator[tuple[str, bytes, bytes
     pending: tuple[str, bytes] | None = None
     for member in tar:
         found = _MEMBER_RE.match(member.name)
-        if not member.isfile() or found is None:
-            raise ExportError(f"{shard}: unexpected member {member.name!r}")
-        fh = tar.extractfile(member)
-        assert fh is not None  # a regular file
-        data = fh.read()
+        problem = member_problem(member)
+        if problem is not None or found is None:
+            raise ExportError(f"{shard}: unexpected {problem or f'member {member.name!a}'}")
+        data = read_member(tar, member)
         key, ext = found["key"], found["ext"]
         if ext == "jpg" and pending is None:
             pending = (key, data)
@@ -346,18 +355,19 @@ def _export_shard(
             "samples": [rewritten(s, f"{name}: {s.get('key')!r}") for s in doc["samples"]],
         }
 
-    with open(src / name, "rb") as fh, ShardWriter(stage / name) as out:
+    with open_build_file(src, name) as fh, ShardWriter(stage / name) as out:
         reader = _HashingReader(fh)
         try:
             with tarfile.open(fileobj=reader, mode="r|", bufsize=1 << 20) as tar:  # type: ignore[call-overload]
                 for key, jpg, raw in _items(tar, name):
                     out.add(key, {"jpg": jpg, "json": dumps(rewritten_item(key, raw)).encode()})
-        except (tarfile.TarError, json.JSONDecodeError, UnicodeDecodeError, ExportError) as exc:
+        except (tarfile.TarError, ValueError, RecursionError, KeyError, TypeError) as exc:
             if reader.finish() != entry["sha256"]:
                 raise _changed(src / name) from None
             if isinstance(exc, ExportError):
                 raise
-            raise ExportError(f"{src / name} is malformed: {exc}") from None
+            what = f"{type(exc).__name__}: {str(exc)[:200]}"
+            raise ExportError(f"{src / name} is malformed: {what}") from None
         if reader.finish() != entry["sha256"]:
             raise _changed(src / name)
     if len(keys) != entry["samples"]:
@@ -374,12 +384,22 @@ def _export_shard(
     return _ShardResult(info, keys, src_text, tgt_text, target_tokens)
 
 
-def _write_meta(src: Path, stage: Path, result: _ShardResult, fmt: BoxFormat) -> list[str]:
-    """The parquet and stats.json beside a rewritten shard; returns their names."""
+def _write_meta(
+    src: Path, stage: Path, result: _ShardResult, fmt: BoxFormat, source_sha256: str
+) -> list[str]:
+    """The parquet and stats.json beside a rewritten shard (checked to be those of the
+    source shard of ``source_sha256``: the manifest hashes neither); returns their names."""
     stem = result.info.name.removesuffix(".tar")
     parquet, stats = f"{stem}.parquet", f"{stem}.stats.json"
-    table = pq.ParquetFile(src / parquet).read()  # read_table would import pyarrow.dataset
-    if table.column("key").to_pylist() != result.keys:
+    try:  # the parquet is not hashed by the manifest: checked against the shard it was read
+        with open_build_file(src, parquet) as fh:
+            table = pq.ParquetFile(fh).read()  # read_table would import pyarrow.dataset
+        keys = table.column("key").to_pylist()
+    except FileNotFoundError:
+        raise ExportError(f"{src / parquet}: missing (every shard has its parquet)") from None
+    except (KeyError, OSError, pa.ArrowException) as exc:
+        raise ExportError(f"{src / parquet}: not the shard's parquet: {str(exc)[:200]}") from None
+    if keys != result.keys or table.schema.names != SHARD_META_SCHEMA.names:
         raise ExportError(f"{src / parquet}: its rows are not the samples of {result.info.name}")
     for column, values in (
         ("src_text", result.src_text),
@@ -393,7 +413,15 @@ def _write_meta(src: Path, stage: Path, result: _ShardResult, fmt: BoxFormat) ->
     tmp = tmp_path(stage / parquet)
     pq.write_table(table, tmp)
     tmp.replace(stage / parquet)
-    shard_stats = read_json(src / stats)
+    try:
+        shard_stats = json.loads(read_build_text(src, stats, max_bytes=MAX_JSON_MEMBER_BYTES))
+        ShardStats.model_validate(shard_stats)
+    except FileNotFoundError:
+        raise ExportError(f"{src / stats}: missing (every shard has its stats.json)") from None
+    except (ValueError, RecursionError) as exc:  # JSONDecodeError, ValidationError
+        raise ExportError(f"{src / stats}: not a shard's stats: {str(exc)[:200]}") from None
+    if (shard_stats["shard"], shard_stats["sha256"]) != (result.info.name, source_sha256):
+        raise ExportError(f"{src / stats}: not the stats of {result.info.name} its manifest lists")
     shard_stats.update(bytes=result.info.bytes, sha256=result.info.sha256)
     write_json(stage / stats, shard_stats)
     return [parquet, stats]
@@ -406,23 +434,16 @@ def read_source(out: Path) -> tuple[dict[str, Any], str]:
     """A finished tio-data build's manifest and its sha256; an :class:`ExportError` for
     anything else (no folder, no manifest, an export)."""
     path = out / "manifest.json"
-    if not out.is_dir():
-        raise ExportError(f"build folder not found: {out}")
-    if not path.is_file():
-        raise ExportError(f"{out} is not a finished tio-data build (no manifest.json)")
-    try:
-        manifest = read_json(path)
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ExportError(f"{path} is not a tio-data manifest: {exc}") from None
-    tool = manifest.get("tool") if isinstance(manifest, dict) else None
-    if not isinstance(tool, dict) or tool.get("name") != "tio-data" or "shards" not in manifest:
+    manifest = load_build_manifest(out)  # schema, plain shard names: BuildFolderError
+    if manifest["tool"]["name"] != "tio-data":
         raise ExportError(f"{path} is not a tio-data manifest")
     if manifest.get("kind") == "export":
         name = manifest.get("box_format", {}).get("name")
         raise ExportError(
             f"{out} is an export (box format {name}); export from the build it was made from"
         )
-    return manifest, sha256_file(path)
+    with open_build_file(out, "manifest.json") as fh:
+        return manifest, hashlib.file_digest(fh, "sha256").hexdigest()
 
 
 def _marker(wd: WorkDir) -> dict[str, Any] | None:
@@ -503,7 +524,10 @@ def export_build(
         "export_version": EXPORT_VERSION,
     }
     shards = source["shards"]
-    side = [n for n in SIDE_FILES if n in source.get("files", []) and (out / n).is_file()]
+    side = [n for n in SIDE_FILES if n in source["files"]]
+    for name in side:
+        if (problem := build_file_problem(out, name)) is not None:
+            raise ExportError(f"{out / name}: {problem} (the manifest lists it)")
     stems = [e["name"].removesuffix(".tar") for e in shards]
     files = sorted(
         [
@@ -553,11 +577,12 @@ def _write_export(
         for entry in source["shards"]:
             result = _export_shard(out, entry, stage, fmt, grouped=grouped, tally=tally, bar=bar)
             infos.append(result.info)
-            written += [entry["name"], *_write_meta(out, stage, result, fmt)]
+            written += [entry["name"], *_write_meta(out, stage, result, fmt, entry["sha256"])]
     side_files: dict[str, str] = {}
     for name in SIDE_FILES:
-        if name in source.get("files", []) and (out / name).is_file():
-            shutil.copyfile(out / name, stage / name)
+        if name in source["files"]:
+            with open_build_file(out, name) as fh, open(stage / name, "wb") as copy:
+                shutil.copyfileobj(fh, copy, 1 << 20)
             written.append(name)
             side_files[name] = sha256_file(stage / name)
     hub = hub_file_names(source)

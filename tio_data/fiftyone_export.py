@@ -61,6 +61,7 @@ from pydantic import ValidationError
 from tqdm import tqdm
 
 from tio_data.boxes import pixel_to_normalized
+from tio_data.build_folder import load_build_manifest, open_build_file
 from tio_data.errors import TioDataError
 from tio_data.files import dumps, sha256_file, tmp_path, writer_tag
 from tio_data.grouped import GroupedShardError, expand_groups
@@ -127,13 +128,19 @@ def media_path(media_dir: Path, sha256: str) -> Path:
 
 
 def _read_manifest(out: Path) -> Manifest:
-    path = out / "manifest.json"
-    if not path.is_file():
-        raise FiftyOneExportError(f"{out}: no manifest.json: not a finished tio-data build")
-    try:
-        return Manifest.model_validate_json(path.read_bytes())
-    except ValidationError as exc:
-        raise FiftyOneExportError(f"{path}: not a tio-data manifest: {_first(exc)}") from None
+    """The build's manifest, checked (:func:`tio_data.build_folder.load_build_manifest`)."""
+    return Manifest.model_validate(load_build_manifest(out, export=False))
+
+
+def _check_shard_bytes(out: Path, name: str, sha256: str) -> None:
+    """The shard is a regular file of the folder with the bytes its manifest hashed: a
+    shard edited by hand is refused before webdataset reads a member of it."""
+    with open_build_file(out, name) as fh:
+        if hashlib.file_digest(fh, "sha256").hexdigest() != sha256:
+            raise FiftyOneExportError(
+                f"{out / name}: not the shard its manifest lists (sha256 differs); run "
+                "tio-data validate on the build"
+            )
 
 
 def _first(exc: ValidationError) -> str:
@@ -215,8 +222,12 @@ def read_build(
         spill_files: dict[str, Any] = {}
         for entry in manifest.shards:
             path = out / entry.name
-            if not path.is_file():
-                raise FiftyOneExportError(f"{path}: listed in the manifest, missing on disk")
+            try:
+                _check_shard_bytes(out, entry.name, entry.sha256)
+            except FileNotFoundError:
+                raise FiftyOneExportError(
+                    f"{path}: listed in the manifest, missing on disk"
+                ) from None
             n = 0
             for key, jpg, sample in _shard_samples(path):
                 n += 1

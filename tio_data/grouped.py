@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import functools
 import json
+import os
 import random
 import re
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -129,10 +130,11 @@ def split_shards(out: str | Path, split: str) -> list[str]:
     """The shard files of ``split`` in a build folder, in index order: those its
     ``manifest.json`` lists, or, without a manifest (a folder of copied shards), the
     ``{split}-NNNNNN.tar`` files in it."""
+    from tio_data.build_folder import load_build_manifest  # imports pydantic models
+
     out = Path(out)
-    manifest = out / "manifest.json"
-    if manifest.exists():
-        entries = json.loads(manifest.read_text(encoding="utf-8"))["shards"]
+    if os.path.lexists(out / "manifest.json"):  # checked: plain shard names of this folder
+        entries = load_build_manifest(out)["shards"]
         names = sorted(e["name"] for e in entries if e["split"] == split)
     else:
         names = sorted(p.name for p in out.glob(f"{split}-[0-9][0-9][0-9][0-9][0-9][0-9].tar"))

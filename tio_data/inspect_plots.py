@@ -29,6 +29,7 @@ import polars as pl
 from pydantic import ValidationError
 
 from tio_data.boxes import NUM_BINS
+from tio_data.build_folder import build_file_problem
 from tio_data.errors import TioDataError
 from tio_data.tokens import (
     HISTOGRAM_EDGES,
@@ -136,9 +137,12 @@ class Distributions:
 def shard_parquets(out: Path, manifest: Mapping[str, Any]) -> list[Path]:
     """The parquet beside every shard the manifest lists; a missing one is an error."""
     paths = [out / (Path(s["name"]).stem + ".parquet") for s in manifest["shards"]]
-    missing = [p.name for p in paths if not p.is_file()]
+    missing = [p.name for p in paths if build_file_problem(out, p.name) == "missing"]
     if missing:
         raise InspectError(f"{out}: missing shard parquet files {missing[:5]}")
+    for p in paths:  # a symlink out of the folder, a FIFO: never read
+        if (problem := build_file_problem(out, p.name)) is not None:
+            raise InspectError(f"{p}: {problem}")
     return paths
 
 
@@ -151,6 +155,15 @@ def read_distributions(out: Path, manifest: Mapping[str, Any]) -> Distributions:
     if not files:
         empty = Histogram((0.0,), (0,))
         return Distributions(samples, {}, empty, empty, _no_lengths(manifest))
+    try:
+        return _distributions(manifest, files, samples)
+    except (OSError, pl.exceptions.PolarsError) as exc:  # a parquet not of a shard's schema
+        raise InspectError(f"{out}: the shard parquets cannot be read: {str(exc)[:200]}") from None
+
+
+def _distributions(
+    manifest: Mapping[str, Any], files: list[Path], samples: dict[tuple[str, str, str], int]
+) -> Distributions:
     lf = pl.scan_parquet([str(f) for f in files])
     images = {
         (r["split"], r["source"]): int(r["images"])

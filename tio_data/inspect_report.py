@@ -22,20 +22,27 @@ from __future__ import annotations
 import base64
 import html
 import io
-import json
 import math
 import tarfile
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
+import pyarrow as pa
 import pyarrow.parquet as pq
 from PIL import Image, ImageDraw, ImageFont, ImageOps
 from pydantic import ValidationError
 
 from tio_data import __version__
 from tio_data.boxes import BoxTuple, scale_box
+from tio_data.build_folder import (
+    image_header_problem,
+    load_build_manifest,
+    member_problem,
+    open_build_file,
+    read_member,
+)
 from tio_data.files import atomic_write_bytes, atomic_write_text
 from tio_data.grouped import GroupedShardError, expand_groups
 from tio_data.inspect_plots import (
@@ -84,13 +91,10 @@ class ReportResult:
 
 
 def load_manifest(out: Path) -> dict[str, Any]:
+    """The build's manifest, checked (:func:`tio_data.build_folder.load_build_manifest`:
+    its schema, plain shard names, a regular file): a tampered one is one error."""
     path = out / "manifest.json"
-    if not path.is_file():
-        raise InspectError(f"{out}: no manifest.json (not a finished tio-data build)")
-    try:
-        manifest = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InspectError(f"{path}: not valid JSON: {exc}") from None
+    manifest = load_build_manifest(out)
     missing = [k for k in ("counts", "shards", "sources", "rejects", "splits") if k not in manifest]
     if missing:
         raise InspectError(f"{path}: has no {', '.join(missing)} (not a tio-data manifest)")
@@ -133,17 +137,35 @@ def _wanted_keys(
         parquet = tar.with_suffix(".parquet")
         if not parquet.is_file():
             raise InspectError(f"{parquet}: missing (every shard has its parquet beside it)")
-        cols = pq.read_table(parquet, columns=["key", "task", "image_source_sha256"]).to_pydict()
-        keys: dict[str, str] = {}
-        for key, task, sha in zip(
-            cols["key"], cols["task"], cols["image_source_sha256"], strict=True
-        ):
-            if left.get(task, 0) > 0:
-                left[task] -= 1
-                keys[key] = f"img_{sha[:32]}" if grouped else key
+        try:
+            keys = _first_keys(out, parquet.name, left, grouped=grouped)
+        except (KeyError, TypeError, OSError, pa.ArrowException) as exc:
+            raise InspectError(f"{parquet}: not a shard's parquet: {str(exc)[:200]}") from None
         if keys:
             wanted.append((tar, keys))
     return wanted
+
+
+def _first_keys(
+    out: Path, name: str, left: dict[str, int], *, grouped: bool
+) -> dict[str, str]:
+    """The keys of the parquet ``name`` whose task still wants samples (``left`` counts
+    down), as ``{sample key: tar key prefix}``."""
+    with open_build_file(out, name) as fh:
+        table = pq.ParquetFile(fh).read(columns=["key", "task", "image_source_sha256"])
+    keys: dict[str, str] = {}
+    for key, task, sha in zip(
+        table.column("key").to_pylist(),
+        table.column("task").to_pylist(),
+        table.column("image_source_sha256").to_pylist(),
+        strict=True,
+    ):
+        if left.get(task, 0) > 0:
+            if not isinstance(key, str) or not isinstance(sha, str):
+                raise TypeError(f"row of sample {key!a} has no key or image hash")
+            left[task] -= 1
+            keys[key] = f"img_{sha[:32]}" if grouped else key
+    return keys
 
 
 def _tar_items(tar_path: Path, prefixes: set[str], *, grouped: bool) -> Iterator[dict[str, Any]]:
@@ -152,20 +174,22 @@ def _tar_items(tar_path: Path, prefixes: set[str], *, grouped: bool) -> Iterator
     each yielded as soon as it has its jpg and json. Only the headers of the other
     members are read: tarfile seeks over their data."""
     item: dict[str, Any] = {}
-    with tarfile.open(tar_path, "r:") as tar:
+    with (
+        open_build_file(tar_path.parent, tar_path.name) as fh,
+        tarfile.open(fileobj=fh, mode="r:") as tar,
+    ):
         for member in tar:
             key, _, ext = member.name.partition(".")
             if (key[:36] if grouped else key) not in prefixes:
                 continue
+            if (problem := member_problem(member)) is not None:
+                raise InspectError(f"{tar_path}: {problem}")
             if item and item["__key__"] != key:
                 yield item
                 item = {}
-            fh = tar.extractfile(member)
-            if fh is None:
-                raise InspectError(f"{tar_path}: member {member.name!r} is not a file")
             item.setdefault("__key__", key)
             item["__url__"] = str(tar_path)
-            item[ext] = fh.read()
+            item[ext] = read_member(tar, member)
             if "jpg" in item and "json" in item:
                 yield item
                 item = {}
@@ -231,6 +255,8 @@ def _parse_sample(tar: Path, item: Mapping[str, Any]) -> Sample:
 def _show(tar: Path, sample: Sample, jpg: bytes) -> ShownSample:
     frame = (sample.image.width, sample.image.height)
     box = sample.target.box if sample.target is not None else None
+    if (problem := image_header_problem(jpg, *frame)) is not None:  # never decode a bomb
+        raise InspectError(f"{tar}: sample {sample.key!r}: {problem}")
     try:
         thumb = box_thumbnail(jpg, frame, box)
     except (OSError, ValueError) as exc:
@@ -349,6 +375,18 @@ class RejectReason:
     examples: list[Reject]
 
 
+MAX_REJECT_LINE_BYTES = 64 << 10  # a reject's detail is cut to 300 characters by the build
+
+
+def _bounded_lines(fh: BinaryIO, path: Path) -> Iterator[bytes]:
+    """The lines of ``rejects.jsonl``, each read with a bound: a huge line is an error,
+    never held in memory."""
+    while line := fh.readline(MAX_REJECT_LINE_BYTES + 1):
+        if len(line) > MAX_REJECT_LINE_BYTES and not line.endswith(b"\n"):
+            raise InspectError(f"{path}: a line of more than {MAX_REJECT_LINE_BYTES} bytes")
+        yield line
+
+
 def reject_examples(
     out: Path, manifest: Mapping[str, Any], per_reason: int = REJECT_EXAMPLES
 ) -> list[RejectReason]:
@@ -365,8 +403,8 @@ def reject_examples(
             f"{path}: missing, but the manifest counts {sum(counts.values())} rejects"
         )
     if counts:
-        with path.open(encoding="utf-8") as fh:
-            for lineno, line in enumerate(fh, 1):
+        with open_build_file(out, "rejects.jsonl") as fh:
+            for lineno, line in enumerate(_bounded_lines(fh, path), 1):
                 try:
                     reject = Reject.model_validate_json(line)
                 except ValidationError as exc:

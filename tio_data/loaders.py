@@ -42,6 +42,7 @@ from typing import Any
 from PIL import Image
 
 from tio_data.boxes import BoxTuple, scale_box
+from tio_data.build_folder import image_header_problem, load_build_manifest, read_build_text
 from tio_data.dataset_card import wids_index_name
 from tio_data.grouped import sample_pipeline
 
@@ -75,6 +76,9 @@ def _where(item: dict[str, Any]) -> str:
 
 def _decode_image(item: dict[str, Any], info: dict[str, Any]) -> Image.Image:
     """The item's JPEG as RGB, checked to be the size its JSON says (the frame of the box)."""
+    problem = image_header_problem(item["jpg"], info["width"], info["height"])
+    if problem is not None:  # checked before decoding: a bomb's header says its size
+        raise LoaderError(f"{_where(item)}: {problem}")
     try:
         with Image.open(io.BytesIO(item["jpg"])) as img:
             image = img.convert("RGB")
@@ -298,6 +302,22 @@ def _wids_item(item: dict[str, Any], *, resize: tuple[int, int] | None) -> dict[
     return decode_sample(raw, resize=resize)
 
 
+def _check_wids_index(out: Path, split: str) -> None:
+    """The index lists only the split's shards of the folder's (checked) manifest, by
+    plain name: an index edited to point at another file would have wids map it."""
+    manifest = load_build_manifest(out)
+    shards = {e["name"] for e in manifest["shards"] if e["split"] == split}
+    name = wids_index_name(split)
+    try:
+        index = json.loads(read_build_text(out, name, max_bytes=64 << 20))
+        urls = [entry["url"] for entry in index["shardlist"]]
+    except (ValueError, RecursionError, KeyError, TypeError) as exc:
+        raise LoaderError(f"{out / name}: not a wids index ({type(exc).__name__})") from None
+    stray = [u for u in urls if u not in shards]
+    if stray:
+        raise LoaderError(f"{out / name}: lists {stray[0]!a}, not a {split} shard of the build")
+
+
 def wids_dataset(out: str | Path, split: str, *, resize: Size = None) -> Any:
     """Random access to a build's split through its wids index (needs the ``wids``
     package): ``ds[i]`` is the i-th tar item of the split in shard order, as a loader
@@ -308,6 +328,7 @@ def wids_dataset(out: str | Path, split: str, *, resize: Size = None) -> Any:
     index = Path(out) / wids_index_name(split)
     if not index.is_file():
         raise FileNotFoundError(f"{index}: no wids index (is {out} a finished build?)")
+    _check_wids_index(Path(out), split)
     return wids.ShardListDataset(
         str(index),
         localname=ShardsInPlace(),

@@ -58,7 +58,6 @@ from tio_data.boxes import (
     validate_pixel_box,
 )
 from tio_data.build_folder import (
-    MAX_JSON_MEMBER_BYTES,
     BuildFolderError,
     build_file_problem,
     image_header_problem,
@@ -510,8 +509,7 @@ def _tar_items(
     with tarfile.open(fileobj=fh, mode="r:") as tar:
         for m in tar:
             name_key, _, ext = m.name.partition(".")
-            limit = MAX_JSON_MEMBER_BYTES if ext == "json" else None
-            problem = member_problem(m) if limit is None else member_problem(m, max_bytes=limit)
+            problem = member_problem(m)
             if problem is not None:
                 report.add(name, f"unexpected {problem}")
                 continue
