@@ -247,7 +247,9 @@ def image_header_problem(
         with Image.open(io.BytesIO(jpeg), formats=["JPEG"]) as im:
             size, mode = im.size, im.mode
             orientation = im.getexif().get(0x0112, 1)
-    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as exc:
+    except Image.DecompressionBombError:  # Pillow's own bound, above twice ~89 M pixels
+        return f"image header says more than {max_pixels} pixels"
+    except (OSError, SyntaxError, ValueError) as exc:
         return f"image is not a readable JPEG: {str(exc)[:200]}"
     if size[0] * size[1] > max_pixels:
         return f"image header says {size[0]}x{size[1]}, more than {max_pixels} pixels"

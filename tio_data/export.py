@@ -420,7 +420,11 @@ def _write_meta(
         raise ExportError(f"{src / stats}: missing (every shard has its stats.json)") from None
     except (ValueError, RecursionError) as exc:  # JSONDecodeError, ValidationError
         raise ExportError(f"{src / stats}: not a shard's stats: {str(exc)[:200]}") from None
-    if (shard_stats["shard"], shard_stats["sha256"]) != (result.info.name, source_sha256):
+    if (shard_stats["shard"], shard_stats["sha256"], shard_stats["samples"]) != (
+        result.info.name,
+        source_sha256,
+        result.info.samples,
+    ):
         raise ExportError(f"{src / stats}: not the stats of {result.info.name} its manifest lists")
     shard_stats.update(bytes=result.info.bytes, sha256=result.info.sha256)
     write_json(stage / stats, shard_stats)
