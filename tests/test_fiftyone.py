@@ -369,7 +369,8 @@ def test_a_media_folder_inside_the_build_is_refused(per_sample: Path) -> None:
 
 def _copy_with_broken_image(src: Path, dst: Path) -> str:
     """A copy of a per-sample build whose first image in train-000000.tar has one byte
-    changed (its JSON still claims the old sha256); returns that item's key."""
+    changed (its JSON still claims the old sha256, the manifest is made to hash the new
+    shard: else the shard's hash refuses it first); returns that item's key."""
     shutil.copytree(src, dst)
     shard = dst / "train-000000.tar"
     buf = io.BytesIO()
@@ -382,6 +383,10 @@ def _copy_with_broken_image(src: Path, dst: Path) -> str:
                 data = data[:-3] + bytes([data[-3] ^ 0xFF]) + data[-2:]
             out.addfile(m, io.BytesIO(data))
     shard.write_bytes(buf.getvalue())
+    manifest = json.loads((dst / "manifest.json").read_text())
+    entry = next(e for e in manifest["shards"] if e["name"] == shard.name)
+    entry.update(bytes=len(buf.getvalue()), sha256=hashlib.sha256(buf.getvalue()).hexdigest())
+    (dst / "manifest.json").write_text(json.dumps(manifest))
     assert broken is not None
     return broken
 

@@ -165,7 +165,8 @@ def load_build_manifest(out: Path | str, *, export: bool | None = None) -> dict[
     try:
         text = read_build_text(out, "manifest.json", max_bytes=MAX_MANIFEST_BYTES)
     except FileNotFoundError:
-        raise BuildFolderError(f"{out}: no manifest.json (not a finished tio-data build)") from None
+        what = "is not a finished tio-data build (no manifest.json)"
+        raise BuildFolderError(f"{out} {what}") from None
     try:
         manifest = json.loads(text)
     except (ValueError, RecursionError) as exc:  # JSONDecodeError, ints over 4300 digits

@@ -72,6 +72,7 @@ from tio_data.boxes import (
 )
 from tio_data.build_folder import (
     MAX_JSON_MEMBER_BYTES,
+    BuildFolderError,
     build_file_problem,
     load_build_manifest,
     member_problem,
@@ -438,7 +439,10 @@ def read_source(out: Path) -> tuple[dict[str, Any], str]:
     """A finished tio-data build's manifest and its sha256; an :class:`ExportError` for
     anything else (no folder, no manifest, an export)."""
     path = out / "manifest.json"
-    manifest = load_build_manifest(out)  # schema, plain shard names: BuildFolderError
+    try:
+        manifest = load_build_manifest(out)  # its schema, plain shard names
+    except BuildFolderError as exc:
+        raise ExportError(str(exc)) from None
     if manifest["tool"]["name"] != "tio-data":
         raise ExportError(f"{path} is not a tio-data manifest")
     if manifest.get("kind") == "export":

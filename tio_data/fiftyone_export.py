@@ -61,7 +61,7 @@ from pydantic import ValidationError
 from tqdm import tqdm
 
 from tio_data.boxes import pixel_to_normalized
-from tio_data.build_folder import load_build_manifest, open_build_file
+from tio_data.build_folder import BuildFolderError, load_build_manifest, open_build_file
 from tio_data.errors import TioDataError
 from tio_data.files import dumps, sha256_file, tmp_path, writer_tag
 from tio_data.grouped import GroupedShardError, expand_groups
@@ -129,7 +129,12 @@ def media_path(media_dir: Path, sha256: str) -> Path:
 
 def _read_manifest(out: Path) -> Manifest:
     """The build's manifest, checked (:func:`tio_data.build_folder.load_build_manifest`)."""
-    return Manifest.model_validate(load_build_manifest(out, export=False))
+    if not os.path.lexists(out / "manifest.json"):
+        raise FiftyOneExportError(f"{out}: no manifest.json: not a finished tio-data build")
+    try:
+        return Manifest.model_validate(load_build_manifest(out, export=False))
+    except BuildFolderError as exc:
+        raise FiftyOneExportError(str(exc)) from None
 
 
 def _check_shard_bytes(out: Path, name: str, sha256: str) -> None:

@@ -76,9 +76,9 @@ def _where(item: dict[str, Any]) -> str:
 
 def _decode_image(item: dict[str, Any], info: dict[str, Any]) -> Image.Image:
     """The item's JPEG as RGB, checked to be the size its JSON says (the frame of the box)."""
-    problem = image_header_problem(item["jpg"], info["width"], info["height"])
+    problem = image_header_problem(item["jpg"])
     if problem is not None:  # checked before decoding: a bomb's header says its size
-        raise LoaderError(f"{_where(item)}: {problem}")
+        raise LoaderError(f"{_where(item)}: the image is refused before decoding: {problem}")
     try:
         with Image.open(io.BytesIO(item["jpg"])) as img:
             image = img.convert("RGB")
