@@ -267,6 +267,28 @@ def test_recipe_key_downgrades_and_the_flag_overrides_it(
     assert run.proc.returncode == 2 and named in run.error_lines[0]
 
 
+def test_an_unreadable_refs_file_hides_evaluation_refs_and_stops_the_build(
+    demo_sources: Path, tmp_path: Path
+) -> None:
+    """A refs pickle holds every split's refs: one that cannot be loaded hides the images
+    of its val/test refs, so its reject's split is unknown and the strict default stops
+    (``warn`` goes on, and the manifest counts it)."""
+    src = copy_demo(demo_sources, tmp_path)
+    data = (src / REFS).read_bytes()
+    (src / REFS).write_bytes(data[: len(data) // 2])  # cut in half: unreadable
+    recipe = trimmed_recipe(tmp_path, {"refcoco", "llava_conversation_58k"})
+    run = cli_build(recipe, src, tmp_path / "strict")
+    assert run.proc.returncode == 2
+    (line,) = run.error_lines
+    assert f"{REFS} row 0, split unknown (the file holds every split): file_unreadable" in line
+    run = cli_build(recipe, src, tmp_path / "warn", "--allow-unknown-evaluation-images")
+    assert run.proc.returncode == 0, run.proc.stderr[-2000:]
+    (reject,) = rejects_of(tmp_path / "warn", REFS)
+    assert (reject["reason"], reject["split"]) == ("file_unreadable", None)
+    exclusion = check_outputs(tmp_path / "warn").manifest["exclusion"]
+    assert exclusion["rejected_evaluation_records_without_image"] == 1
+
+
 # --------------------------------------------------------------------------- other adapters
 
 

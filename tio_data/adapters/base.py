@@ -423,9 +423,14 @@ class Adapter(ABC):
         row: int | None = None,
         item: int | None = None,
         record_id: object = None,
+        split_known: bool = True,
     ) -> Reject:
+        """A reject at a position of ``f``, on its split; ``split_known=False`` for what
+        may hold records of any split (a RefCOCO refs file that cannot be loaded): its
+        split is None, which the leakage gate counts as an unknown evaluation image."""
         prov = Provenance(file=f.rel, line=line, row=row, item=item)
-        return Reject.at(self.source, prov, code, detail, record_id=record_id, split=f.split)
+        split = f.split if split_known else None
+        return Reject.at(self.source, prov, code, detail, record_id=record_id, split=split)
 
     def reject_bad(
         self,

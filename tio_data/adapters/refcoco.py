@@ -550,14 +550,16 @@ class RefCocoAdapter(Adapter):
         if f.layout == HUB:
             yield from self._read_hub(f, ctx)
             return
+        # A refs file that cannot be loaded holds refs of every split, evaluation ones
+        # included: its reject's split is unknown (the leakage gate's unknown images).
         try:
             refs = load_refs(f.path)
         except RefsUnreadableError as exc:
-            yield self.reject(f, "file_unreadable", str(exc), row=0)
+            yield self.reject(f, "file_unreadable", str(exc), row=0, split_known=False)
             return
         if f.layout == UNREADABLE:  # it loads now: it changed since it was listed
             detail = "the refs file could not be loaded when the source was listed"
-            yield self.reject(f, "file_unreadable", detail, row=0)
+            yield self.reject(f, "file_unreadable", detail, row=0, split_known=False)
             return
         plan = SplitPlan.of(refs)
         mine = [(i, ref) for i, ref in enumerate(refs) if plan.task_of(ref) == f.split]

@@ -43,6 +43,7 @@ from tio_data.pipeline.image_stage import image_failures
 from tio_data.pipeline.render import encode_choice
 from tio_data.pipeline.scan import (
     MAX_UNKNOWN_SHOWN,
+    UNKNOWN_SPLIT,
     ScannedRecords,
     scan_index_path,
     scan_paths,
@@ -177,21 +178,22 @@ def _evaluation_images(
         ids.update(pc.unique(t.column("image_id").filter(mask)).to_pylist())
         hashes.update(pc.unique(t.column("image_sha256").filter(mask)).to_pylist())
     accepted = set(ids)
+    evaluation = {*eval_splits, UNKNOWN_SPLIT}  # a reject's split it could not tell counts
     without = 0
     unknown: list[str] = []
     for task in ctx.scan_tasks:
         _, _, stats_path = scan_paths(ctx.workdir.scan_base(task.source, task.index))
         st = read_stage(stats_path, ScanStats)
         for split, image_id, sha256 in st.rejected_evaluation_images:
-            if split in eval_splits:
+            if split in evaluation:
                 if image_id is not None:
                     ids.add(image_id)
                 if sha256 is not None:
                     hashes.add(sha256)
         without += sum(
-            n for split, n in st.rejected_evaluation_without_image.items() if split in eval_splits
+            n for split, n in st.rejected_evaluation_without_image.items() if split in evaluation
         )
-        if any(split in eval_splits for split in st.rejected_evaluation_without_image):
+        if any(split in evaluation for split in st.rejected_evaluation_without_image):
             unknown.extend(st.unknown_evaluation_images)
     from_splits = len(ids)
     ids.update(ctx.user_exclude_ids)

@@ -84,6 +84,11 @@ class ScannedRecords:
         return record_from_json(col[row].as_py())
 
 
+# The split of a reject from a file of every split that could not be read (a RefCOCO refs
+# pickle): it counts as an evaluation split for leakage.
+UNKNOWN_SPLIT = "unknown"
+
+
 @dataclass
 class _Tally:
     """What a scan task counts besides its records."""
@@ -96,13 +101,16 @@ class _Tally:
 
     def add(self, reject: Reject, ctx: ReadContext) -> None:
         self.rejected[reject.reason] += 1
-        if reject.split is not None and ctx.is_evaluation(reject.split):
+        # a split of None is unknown (a file of every split that cannot be read): it may
+        # be an evaluation record
+        if reject.split is None or ctx.is_evaluation(reject.split):
             if reject.image_id is None and reject.image_sha256 is None:
-                self.eval_without_image[reject.split] += 1
+                self.eval_without_image[reject.split or UNKNOWN_SPLIT] += 1
                 if len(self.unknown_images) < MAX_UNKNOWN_SHOWN:
                     self.unknown_images.append(unknown_image_entry(reject))
             else:
-                self.eval_images.add((reject.split, reject.image_id, reject.image_sha256))
+                split = reject.split or UNKNOWN_SPLIT
+                self.eval_images.add((split, reject.image_id, reject.image_sha256))
         if reject.reason == "record_invalid" and len(self.invalid_examples) < _EXAMPLES:
             where = f"line {reject.line}" if reject.line is not None else f"row {reject.row}"
             self.invalid_examples.append(f"{where}: {reject.detail}")
@@ -118,7 +126,8 @@ def unknown_image_entry(reject: Reject) -> str:
     ]
     record = f" (record {reject.record_id})" if reject.record_id is not None else ""
     position = f" {', '.join(where)}" if where else ""
-    return f"{reject.file}{position}{record}, split {reject.split}: {reject.reason}"
+    split = reject.split or "unknown (the file holds every split)"
+    return f"{reject.file}{position}{record}, split {split}: {reject.reason}"
 
 
 def _check_unknown_images(tally: _Tally, policy: str) -> None:
