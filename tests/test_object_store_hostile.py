@@ -198,3 +198,31 @@ def test_a_server_slower_than_the_read_timeout_is_one_error_and_a_rerun_resumes(
 ) -> None:
     healed.delay_s = 4.0  # twice FAST's read_timeout
     _fails_then_resumes(s3, healed, recipe, demo_sources, "hostile-slow", "slow")
+
+
+def test_wrong_etags_neither_break_the_upload_nor_fool_the_resume(
+    s3: Server, healed: Hostility, recipe: Path, demo_sources: Path
+) -> None:
+    """ETags are the server's word, not ours (SSE-KMS and S3-compatible stores give ETags
+    that are not the MD5): uploads are checked by size and the sha256 the build stores
+    in each object's metadata. A server answering every PUT and HEAD with a wrong ETag
+    gets the same objects, whose bytes are the manifest's, and a rerun uploads nothing."""
+    import hashlib
+    import json
+
+    bucket = "hostile-etag"
+    s3.client.create_bucket(Bucket=bucket)
+    url = f"s3://{bucket}/ivg"
+    healed.mode, healed.method, healed.path_contains = "etag", "PUT", "/ivg/"
+    done = tio_build(recipe, demo_sources, url)
+    assert done.returncode == 0 and healed.hits > 0, done.stderr
+    healed.method, healed.hits = "HEAD", 0  # the resume's look at what is there
+    again = tio_build(recipe, demo_sources, url)
+    assert again.returncode == 0, again.stderr
+    assert healed.hits > 0 and "already there" in again.stdout
+    manifest = json.loads(
+        s3.client.get_object(Bucket=bucket, Key="ivg/manifest.json")["Body"].read()
+    )
+    for shard in manifest["shards"]:
+        body = s3.client.get_object(Bucket=bucket, Key=f"ivg/{shard['name']}")["Body"].read()
+        assert hashlib.sha256(body).hexdigest() == shard["sha256"]
