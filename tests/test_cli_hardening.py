@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import os
-import resource
 import shutil
 import socket
 import subprocess
@@ -18,82 +17,33 @@ import sys
 from pathlib import Path
 
 import pytest
+from cli_runs import MAX_RSS_MIB, cli_build, run_cli, trimmed_recipe
 
 from tio_data.validate import validate_build
 
 REPO = Path(__file__).resolve().parents[1]
-FULL = REPO / "recipes" / "full.yaml"
 TIMEOUT = 60  # seconds: a hang fails the test instead of blocking the suite
-MAX_RSS_BYTES = 1 << 30
-ALL_BUT = (
-    "invig",
-    "guesswhat",
-    "visdial",
-    "refcoco",
-    "refcocog",
-    "refcocoplus",
-    "cc_sbu_align",
-    "llava_instruct_150k",
-    "llava_conversation_58k",
-    "llava_complex_reasoning_77k",
-    "llava_detail_23k",
-    "openimages",
-)
 
 
 def only(tmp: Path, keep: str, body: str = "", name: str = "trimmed") -> Path:
-    """full.yaml with every source but ``keep`` removed, plus ``body`` (YAML); full's
-    validation and test splits (GuessWhat?! and InViG) go too unless ``keep`` is in them."""
-    removed = ", ".join(s for s in ALL_BUT if s != keep)
-    if keep not in ("guesswhat", "invig") and "remove_splits" not in body:
-        body = "remove_splits: [validation, test]\n" + body
-    path = tmp / f"{name}.yaml"
-    path.write_text(
-        f"version: 1\nextends: {FULL}\nname: {name}\nremove_sources: [{removed}]\n{body}"
-    )
-    return path
+    """full.yaml with every source but ``keep`` removed, plus ``body`` (YAML), full's
+    ``round_total_to: 512`` kept (what the empty-split cases need)."""
+    return trimmed_recipe(tmp, keep, body, name=name, round_total_to=None)
 
 
 def tio(
     *args: str, env: dict[str, str] | None = None, timeout: float = TIMEOUT
 ) -> subprocess.CompletedProcess[str]:
-    """The real CLI in a subprocess: never a traceback; exit 2 is exactly one ``error:`` line."""
-    proc = subprocess.run(
-        [sys.executable, "-m", "tio_data.cli", *args],
-        capture_output=True,
-        text=True,
-        cwd=REPO,
-        timeout=timeout,
-        env=env,
-    )
-    assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
-    if proc.returncode == 2:
-        lines = [line for line in proc.stderr.splitlines() if line.strip()]
-        assert len(lines) == 1 and lines[0].startswith("error: "), proc.stderr[-3000:]
-    return proc
+    return run_cli(*args, env=env, timeout=timeout)
 
 
 def build(recipe: Path, sources: Path, out: Path, *more: str, **kw) -> subprocess.CompletedProcess:
-    return tio(
-        "build",
-        "--recipe",
-        str(recipe),
-        "--sources",
-        str(sources),
-        "--out",
-        str(out),
-        "--no-progress",
-        *more,
-        **kw,
-    )
+    kw.setdefault("timeout", TIMEOUT)
+    return cli_build(recipe, sources, out, *more, workers=None, **kw).proc
 
 
 def leftovers(out: Path) -> list[str]:
     return sorted(p.name for p in out.iterdir()) if out.exists() else []
-
-
-def child_rss() -> int:
-    return resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024
 
 
 # --------------------------------------------------------------- item 7: empty splits
@@ -253,12 +203,13 @@ def test_a_sparse_terabyte_input_is_refused_before_it_is_read(
         fh.truncate(1 << 40)  # sparse: a preallocated download of 1 TB
     recipe = only(tmp_path, source, "splits:\n  train: {round_total_to: 1}\n")
     out = tmp_path / "out"
-    proc = build(recipe, tree, out)
+    result = cli_build(recipe, tree, out, workers=None, timeout=TIMEOUT)
+    proc = result.proc
     assert proc.returncode == 2
     assert f"error: {file}: 1,099,511,627,776 bytes, more than limits.max_input_bytes" in (
         proc.stderr
     )
-    assert child_rss() < MAX_RSS_BYTES
+    assert result.max_rss_mib < MAX_RSS_MIB
     assert leftovers(out) == []  # refused before OUT was touched
 
 

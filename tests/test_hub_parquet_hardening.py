@@ -12,16 +12,15 @@ from __future__ import annotations
 
 import json
 import os
-import resource
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from cli_runs import MAX_RSS_MIB, cli_build
 
 from tio_data.readers import BadItem, ParquetRow, iter_parquet_rows
 
@@ -39,20 +38,10 @@ def build(src: Path, tmp: Path) -> subprocess.CompletedProcess[str]:
     text += f"limits:\n  max_record_bytes: {MAX_RECORD_BYTES}\n"
     recipe = tmp / "hub.yaml"
     recipe.write_text(text)
-    proc = subprocess.run(
-        [
-            *(sys.executable, "-m", "tio_data.cli", "build", "--recipe", str(recipe)),
-            *("--sources", str(src), "--out", str(tmp / "out"), "--no-progress"),
-        ],
-        capture_output=True,
-        text=True,
-        cwd=REPO,
-        timeout=180,
-        env={**os.environ, "PYTHONPATH": str(REPO)},
-    )
-    assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
-    assert resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss < 1_000_000
-    return proc
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    result = cli_build(recipe, src, tmp / "out", workers=None, env=env)
+    assert result.max_rss_mib < MAX_RSS_MIB
+    return result.proc
 
 
 def copy_sources(demo_sources: Path, tmp: Path) -> Path:

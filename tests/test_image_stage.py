@@ -85,7 +85,9 @@ def test_images_of_records_no_split_draws_are_not_decoded(
     recipe = _recipe(
         tmp_path,
         "invig-only",
-        "splits:\n" + "".join(f"  {s}:\n{remove}" for s in ("train", "validation", "test")),
+        "splits:\n  train:\n    round_total_to: 1\n"  # a train split of InViG's alone
+        + remove
+        + "".join(f"  {s}:\n{remove}" for s in ("validation", "test")),
     )
     calls: list[str] = []
     real = image_stage.prepare_shard_image

@@ -10,37 +10,20 @@ from __future__ import annotations
 
 import json
 import os
-import resource
 import shutil
 import subprocess
-import sys
 from collections import Counter
 from pathlib import Path
 from typing import Any
 
+import cli_runs
 import pytest
+from test_hostile import check_outputs, read_samples
 
-from tests.test_hostile import check_outputs, read_samples
 from tio_data.demo import write_demo_sources
 
 REPO = Path(__file__).resolve().parents[1]
-FULL = REPO / "recipes" / "full.yaml"
-ALL_SOURCES = [
-    "invig",
-    "guesswhat",
-    "visdial",
-    "refcoco",
-    "refcocog",
-    "refcocoplus",
-    "cc_sbu_align",
-    "llava_instruct_150k",
-    "llava_conversation_58k",
-    "llava_complex_reasoning_77k",
-    "llava_detail_23k",
-    "openimages",
-]
 MAX_RECORD_BYTES = 300_000
-CLI = [sys.executable, "-m", "tio_data.cli"]
 GB = 1 << 30
 COCO_RECIPE = """\
 version: 1
@@ -71,15 +54,8 @@ def tree(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def trimmed_recipe(tmp: Path, keep: str, *, max_record_bytes: int = MAX_RECORD_BYTES) -> Path:
     """full.yaml with one source left, every record drawn, a small record limit."""
-    removed = ", ".join(s for s in ALL_SOURCES if s != keep)
-    path = tmp / f"only_{keep}.yaml"
-    path.write_text(
-        f"extends: {json.dumps(str(FULL))}\nname: only_{keep}\n"
-        f"remove_sources: [{removed}]\nremove_splits: [validation, test]\n"
-        "splits: {train: {round_total_to: 1}}\n"
-        f"limits:\n  max_record_bytes: {max_record_bytes}\n"
-    )
-    return path
+    limits = f"limits:\n  max_record_bytes: {max_record_bytes}\n"
+    return cli_runs.trimmed_recipe(tmp, keep, limits, name=f"only_{keep}")
 
 
 def copy_tree(tree: Path, tmp: Path, *edited: str) -> Path:
@@ -95,21 +71,8 @@ def copy_tree(tree: Path, tmp: Path, *edited: str) -> Path:
 
 def build(recipe: Path, sources: Path, out: Path) -> tuple[subprocess.CompletedProcess, int]:
     """The real CLI; (process, peak RSS in bytes of the biggest child so far)."""
-    where = ["--recipe", str(recipe), "--sources", str(sources), "--out", str(out)]
-    proc = subprocess.run(
-        [*CLI, "build", "--no-progress", *where],
-        capture_output=True,
-        text=True,
-        cwd=REPO,
-        timeout=300,
-    )
-    assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
-    assert proc.returncode in (0, 2), (proc.returncode, proc.stderr[-3000:])
-    if proc.returncode == 2:
-        lines = [line for line in proc.stderr.splitlines() if line.strip()]
-        assert lines[0].startswith("error:") and len(lines) == 1, proc.stderr[-3000:]
-    rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024
-    return proc, rss
+    run = cli_runs.cli_build(recipe, sources, out, workers=None, timeout=300)
+    return run.proc, int(run.max_rss_mib * 1024 * 1024)
 
 
 def rejects_at(out: Path, file: str) -> list[tuple[int | None, str]]:

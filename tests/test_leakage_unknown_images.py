@@ -17,100 +17,18 @@ from __future__ import annotations
 
 import json
 import pickle
-import resource
 import shutil
-import subprocess
-import sys
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import pytest
+from cli_runs import cli_build, trimmed_recipe
 from test_hostile import check_outputs
 
 from tio_data.adapters.refcoco import load_refs
 from tio_data.demo.hostile import GuessWhatFile
 
-REPO = Path(__file__).resolve().parents[1]
-FULL = REPO / "recipes" / "full.yaml"
-TIMEOUT = 180
-FULL_SOURCES = (
-    "invig",
-    "guesswhat",
-    "visdial",
-    "refcoco",
-    "refcocog",
-    "refcocoplus",
-    "cc_sbu_align",
-    "llava_instruct_150k",
-    "llava_conversation_58k",
-    "llava_complex_reasoning_77k",
-    "llava_detail_23k",
-    "openimages",
-)
 REFS = "refcoco/refcoco/refs(unc).p"
-
-
-# --------------------------------------------------------------------------- running
-
-
-def trimmed_recipe(tmp: Path, keep: set[str], extra: str = "") -> Path:
-    """full.yaml with only the sources ``keep`` and every record drawn (round_total_to: 1);
-    the validation and test splits are dropped when no source of theirs is kept."""
-    removed = [s for s in FULL_SOURCES if s not in keep]
-    text = f"version: 1\nextends: {FULL}\nname: trimmed\nremove_sources: [{', '.join(removed)}]\n"
-    if not keep & {"invig", "guesswhat"}:
-        text += "remove_splits: [validation, test]\n"
-    text += "splits:\n  train: {round_total_to: 1}\n" + extra
-    path = tmp / "trimmed.yaml"
-    path.write_text(text)
-    return path
-
-
-@dataclass
-class Run:
-    proc: subprocess.CompletedProcess[str]
-    max_rss_mib: float  # peak RSS of the CLI process (and its workers), MiB
-
-    @property
-    def error_lines(self) -> list[str]:
-        return [line for line in self.proc.stderr.splitlines() if line.startswith("error:")]
-
-
-def cli_build(recipe: Path, sources: Path, out: Path, *flags: str) -> Run:
-    """``python -m tio_data.cli build`` in a subprocess: exit 0 or 2, never a traceback,
-    an exit 2 is one ``error:`` line; with the peak RSS of the build's processes."""
-    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "tio_data.cli",
-            "build",
-            "--recipe",
-            str(recipe),
-            "--sources",
-            str(sources),
-            "--out",
-            str(out),
-            "--no-progress",
-            "--workers",
-            "1",
-            *flags,
-        ],
-        capture_output=True,
-        text=True,
-        cwd=REPO,
-        timeout=TIMEOUT,
-    )
-    rss = max(before, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss) / 1024
-    assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
-    assert proc.returncode in (0, 2), (proc.returncode, proc.stderr[-3000:])
-    run = Run(proc, rss)
-    if proc.returncode == 2:
-        lines = [line for line in proc.stderr.splitlines() if line.strip()]
-        assert len(lines) == 1 and lines[0].startswith("error:"), proc.stderr[-3000:]
-    return run
 
 
 def copy_demo(demo_sources: Path, tmp: Path) -> Path:

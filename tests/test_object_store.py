@@ -6,13 +6,11 @@ the missing objects, foreign and other builds are refused, errors are one line."
 from __future__ import annotations
 
 import json
-import logging
 import os
 import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -23,9 +21,8 @@ from unittest.mock import ANY
 import boto3
 import pytest
 from click.testing import Result
-from moto.moto_server import werkzeug_app
+from s3_server import moto_backend, serve_s3
 from typer.testing import CliRunner
-from werkzeug.serving import make_server
 
 from tio_data import object_store
 from tio_data.cli import app
@@ -93,8 +90,7 @@ class S3Server:
 @pytest.fixture(scope="module")
 def s3(tmp_path_factory: pytest.TempPathFactory) -> Iterator[S3Server]:
     """The server, and this process's (and its children's) environment pointing at it."""
-    logging.getLogger("werkzeug").setLevel(logging.ERROR)
-    backend = werkzeug_app.DomainDispatcherApplication(werkzeug_app.create_backend_app)
+    backend = moto_backend()
     server: S3Server | None = None
 
     def logged(environ: dict[str, Any], start_response: Any) -> Any:
@@ -104,31 +100,9 @@ def s3(tmp_path_factory: pytest.TempPathFactory) -> Iterator[S3Server]:
         )
         return backend(environ, start_response)
 
-    httpd = make_server(
-        "127.0.0.1", 0, logged, threaded=True, request_handler=werkzeug_app.MotoRequestHandler
-    )
-    server = S3Server(f"http://127.0.0.1:{httpd.server_port}")
-    thread = threading.Thread(target=httpd.serve_forever, daemon=True)
-    thread.start()
-    home = tmp_path_factory.mktemp("s3-home")
-    env = {
-        "AWS_ACCESS_KEY_ID": "testing",
-        "AWS_SECRET_ACCESS_KEY": "testing",
-        "AWS_DEFAULT_REGION": "us-east-1",
-        "AWS_ENDPOINT_URL_S3": server.url,
-        "AWS_EC2_METADATA_DISABLED": "true",  # never ask a metadata service for credentials
-        "AWS_CONFIG_FILE": str(home / "config"),
-        "AWS_SHARED_CREDENTIALS_FILE": str(home / "credentials"),
-        object_store.STAGING_ENV: str(home / "staging"),
-    }
-    with pytest.MonkeyPatch.context() as mp:
-        for k in [k for k in os.environ if k.startswith("AWS_")]:
-            mp.delenv(k)
-        for k, v in env.items():
-            mp.setenv(k, v)
+    with serve_s3(logged, tmp_path_factory.mktemp("s3-home")) as url:
+        server = S3Server(url)
         yield server
-    httpd.shutdown()
-    thread.join()
 
 
 # ---------------------------------------------------------------- builds to compare with

@@ -6,11 +6,8 @@ against the healed server resumes (the objects already there are reused)."""
 
 from __future__ import annotations
 
-import logging
 import os
 import subprocess
-import sys
-import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -19,8 +16,8 @@ from typing import Any
 
 import boto3
 import pytest
-from moto.moto_server import werkzeug_app
-from werkzeug.serving import make_server
+from cli_runs import cli_build
+from s3_server import moto_backend, serve_s3
 
 from tio_data import object_store
 
@@ -55,8 +52,7 @@ class Server:
 
 @pytest.fixture(scope="module")
 def s3(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
-    logging.getLogger("werkzeug").setLevel(logging.ERROR)
-    backend = werkzeug_app.DomainDispatcherApplication(werkzeug_app.create_backend_app)
+    backend = moto_backend()
     hostility = Hostility()
 
     def hostile(environ: dict[str, Any], start_response: Any) -> Any:
@@ -84,31 +80,8 @@ def s3(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
 
         return backend(environ, wrong_etag)
 
-    httpd = make_server(
-        "127.0.0.1", 0, hostile, threaded=True, request_handler=werkzeug_app.MotoRequestHandler
-    )
-    server = Server(f"http://127.0.0.1:{httpd.server_port}", hostility)
-    thread = threading.Thread(target=httpd.serve_forever, daemon=True)
-    thread.start()
-    home = tmp_path_factory.mktemp("s3-home")
-    env = {
-        "AWS_ACCESS_KEY_ID": "testing",
-        "AWS_SECRET_ACCESS_KEY": "testing",
-        "AWS_DEFAULT_REGION": "us-east-1",
-        "AWS_ENDPOINT_URL_S3": server.url,
-        "AWS_EC2_METADATA_DISABLED": "true",
-        "AWS_CONFIG_FILE": str(home / "config"),
-        "AWS_SHARED_CREDENTIALS_FILE": str(home / "credentials"),
-        object_store.STAGING_ENV: str(home / "staging"),
-    }
-    with pytest.MonkeyPatch.context() as mp:
-        for k in [k for k in os.environ if k.startswith("AWS_")]:
-            mp.delenv(k)
-        for k, v in env.items():
-            mp.setenv(k, v)
-        yield server
-    httpd.shutdown()
-    thread.join()
+    with serve_s3(hostile, tmp_path_factory.mktemp("s3-home")) as url:
+        yield Server(url, hostility)
 
 
 @pytest.fixture
@@ -133,36 +106,10 @@ FAST = '{"config_kwargs": {"read_timeout": 2, "retries": {"max_attempts": 1}}}'
 
 
 def tio_build(recipe: Path, sources: Path, url: str) -> subprocess.CompletedProcess[str]:
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "tio_data.cli",
-            "build",
-            "--recipe",
-            str(recipe),
-            "--sources",
-            str(sources),
-            "--out",
-            url,
-            "--workers",
-            "1",
-            "--no-progress",
-            "--storage-options",
-            FAST,
-        ],
-        capture_output=True,
-        text=True,
-        cwd=REPO,
-        timeout=TIMEOUT,
-        env={**os.environ, "PYTHONPATH": str(REPO)},
-    )
-    assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
-    if proc.returncode != 0:
-        lines = [line for line in proc.stderr.splitlines() if line.strip()]
-        assert proc.returncode == 2 and len(lines) == 1, proc.stderr[-3000:]
-        assert lines[0].startswith("error: "), lines
-    return proc
+    """The real CLI, one worker, fast failures; exit 0 or one ``error:`` line (exit 2)."""
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    run = cli_build(recipe, sources, url, "--storage-options", FAST, timeout=TIMEOUT, env=env)
+    return run.proc
 
 
 def _fails_then_resumes(

@@ -13,16 +13,15 @@ from __future__ import annotations
 import json
 import os
 import random
-import resource
 import shutil
 import subprocess
-import sys
 import tarfile
 from collections import Counter
 from pathlib import Path
 from typing import Any
 
 import pytest
+from cli_runs import FULL_SOURCES, MAX_RSS_MIB, cli_build
 
 from tio_data.prompts import Draw, RenderError, get_task
 from tio_data.prompts.base import TaskRenderer
@@ -33,7 +32,6 @@ from tio_data.schema import Detection, ImageRef, ObjectAnn, Provenance
 REPO = Path(__file__).resolve().parents[1]
 FULL = REPO / "recipes" / "full.yaml"
 LIMIT = 300_000  # limits.max_record_bytes of these builds
-MAX_RSS = 1 << 30
 TRAIN = "openimages/oidv6-train-annotations-bbox.csv"
 TEST = "openimages/test-annotations-bbox.csv"
 CLASSES = "openimages/class-descriptions-boxable.csv"
@@ -41,19 +39,7 @@ HEADER = (
     "ImageID,Source,LabelName,Confidence,XMin,XMax,YMin,YMax,"
     "IsOccluded,IsTruncated,IsGroupOf,IsDepiction,IsInside"
 )
-OTHERS = [
-    "invig",
-    "guesswhat",
-    "visdial",
-    "refcoco",
-    "refcocog",
-    "refcocoplus",
-    "cc_sbu_align",
-    "llava_instruct_150k",
-    "llava_conversation_58k",
-    "llava_complex_reasoning_77k",
-    "llava_detail_23k",
-]
+OTHERS = [s for s in FULL_SOURCES if s != "openimages"]
 DETECTION = get_task("openimages_detection")
 
 
@@ -89,24 +75,10 @@ def tree(demo_sources: Path, tmp: Path) -> Path:
 
 
 def build(recipe_path: Path, sources: Path, out: Path) -> subprocess.CompletedProcess[str]:
-    """The real CLI; no traceback, exit 0 or 2 (then one ``error:`` line), RSS < 1 GB."""
-    proc = subprocess.run(
-        [
-            *(sys.executable, "-m", "tio_data.cli", "build", "--recipe", str(recipe_path)),
-            *("--sources", str(sources), "--out", str(out), "--no-progress"),
-        ],
-        capture_output=True,
-        text=True,
-        cwd=REPO,
-        timeout=300,
-    )
-    assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
-    assert proc.returncode in (0, 2), proc.stderr[-3000:]
-    if proc.returncode == 2:
-        assert proc.stderr.lstrip().startswith("error:"), proc.stderr[-3000:]
-    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024  # Linux: KiB
-    assert peak < MAX_RSS, f"a build peaked at {peak / 2**20:.0f} MiB"
-    return proc
+    """The real CLI (no traceback, exit 0 or 2, then one ``error:`` line), RSS < 1 GB."""
+    run = cli_build(recipe_path, sources, out, workers=None, timeout=300)
+    assert run.max_rss_mib < MAX_RSS_MIB, f"a build peaked at {run.max_rss_mib:.0f} MiB"
+    return run.proc
 
 
 def outputs(out: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:

@@ -14,7 +14,7 @@ import pytest
 from typer.testing import CliRunner
 
 from tio_data.cli import app
-from tio_data.pipeline import run_build
+from tio_data.pipeline import EmptyTrainingSplitError, run_build
 from tio_data.plan_report import PlanReport
 from tio_data.prompts import TASKS
 from tio_data.recipe import Recipe, load_recipe
@@ -412,14 +412,35 @@ def _build_and_check(recipe_path: Path, sources: Path, tmp_path: Path) -> dict:
     return m
 
 
+def _enough_to_train(recipe_path: Path, sources: Path, tmp_path: Path) -> Path:
+    """``recipe_path``, or, when its training split draws fewer samples than its
+    ``round_total_to`` on these small demo sources (TiO's 512: several ablations at demo
+    scale), the build's one ``error:`` checked and the recipe with ``round_total_to: 1``."""
+    flag = "--allow-unknown-evaluation-images"
+    report = plan_json("--recipe", str(recipe_path), "--sources", str(sources), flag)
+    if report.splits["train"].samples:
+        return recipe_path
+    with pytest.raises(EmptyTrainingSplitError, match="round_total_to 512 > "):
+        run_build(recipe_path, sources, tmp_path / "empty", progress=False)
+    assert not (tmp_path / "empty" / "manifest.json").exists()
+    smaller = tmp_path / f"{recipe_path.stem}_round_1.yaml"
+    smaller.write_text(
+        f"extends: {json.dumps(str(recipe_path))}\nname: {recipe_path.stem}_round_1\n"
+        "splits: {train: {round_total_to: 1}}\n"
+    )
+    return smaller
+
+
 @pytest.mark.parametrize("name", PAPER_RECIPES + [f"tio/{n}" for n in TIO_RECIPES])
 def test_every_recipe_builds_on_the_demo_sources(
     name: str, demo_sources: Path, tmp_path: Path
 ) -> None:
     require_tasks(MIXTURE_TASKS)
     path = RECIPES / f"{name}.yaml" if "/" not in name else RECIPES / "ablations" / f"{name}.yaml"
-    m = _build_and_check(path, demo_sources, tmp_path)
-    assert m["splits"]["train"]["samples"] % 512 == 0
+    m = _build_and_check(_enough_to_train(path, demo_sources, tmp_path), demo_sources, tmp_path)
+    assert m["splits"]["train"]["samples"] % m["recipe"]["resolved"]["splits"]["train"][
+        "round_total_to"
+    ] == 0
 
 
 def test_full_at_scale_3_reaches_every_source_and_loads_with_datasets(
@@ -481,8 +502,10 @@ def test_the_ablations_build_at_scale_3(name: str, demo_scale_3: Path, tmp_path:
     reads every sample."""
     require_tasks(MIXTURE_TASKS)
     path = RECIPES / f"{name}.yaml" if "/" not in name else RECIPES / "ablations" / f"{name}.yaml"
-    m = _build_and_check(path, demo_scale_3, tmp_path)
-    assert m["splits"]["train"]["samples"] % 512 == 0
+    m = _build_and_check(_enough_to_train(path, demo_scale_3, tmp_path), demo_scale_3, tmp_path)
+    assert m["splits"]["train"]["samples"] % m["recipe"]["resolved"]["splits"]["train"][
+        "round_total_to"
+    ] == 0
 
 
 def test_plan_reads_headers_unless_told_to_decode(demo_sources: Path, tmp_path: Path) -> None:

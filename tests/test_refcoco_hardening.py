@@ -15,20 +15,12 @@ from typing import Any
 
 import pyarrow as pa
 import pyarrow.parquet as pq
+from cli_runs import MAX_RSS_MIB, cli_build, trimmed_recipe
 from test_hostile import check_outputs
-from test_leakage_unknown_images import (
-    REFS,
-    cli_build,
-    copy_demo,
-    first_ref,
-    rejects_of,
-    trimmed_recipe,
-    write_refs,
-)
+from test_leakage_unknown_images import REFS, copy_demo, first_ref, rejects_of, write_refs
 
 from tio_data.adapters.refcoco import MAX_REF_VALUES, MAX_REFS_OBJECTS, load_refs
 
-MAX_RSS_MIB = 1024
 HUB = "variants/refcoco-hub"
 HUB_RECIPE = "sources:\n  refcoco: {adapter: refcoco, path: variants/refcoco-hub}\n"
 
@@ -46,11 +38,16 @@ def test_refs_pickle_of_millions_of_empty_dicts_is_refused_while_parsing(
     demo_sources: Path, tmp_path: Path
 ) -> None:
     """Twice the object limit in EMPTY_DICT opcodes (one byte each: a 12 MB file that the
-    C unpickler would turn into 12M dicts); refused after the limit, never built."""
+    C unpickler would turn into 12M dicts); refused after the limit, never built. The
+    file's evaluation refs are then unknown: the default stops the build, ``warn`` goes on."""
     src = copy_demo(demo_sources, tmp_path)
     n = 2 * MAX_REFS_OBJECTS
     (src / REFS).write_bytes(b"\x80\x02](" + b"}" * n + b"e.")
-    out, run = build_refcoco(src, tmp_path)
+    (tmp_path / "strict").mkdir()
+    _, strict = build_refcoco(src, tmp_path / "strict")
+    assert strict.proc.returncode == 2
+    assert f"{REFS} row 0, split unknown" in strict.error_lines[0]
+    out, run = build_refcoco(src, tmp_path, "unknown_evaluation_images: warn\n")
     assert run.proc.returncode == 0, run.proc.stderr[-2000:]
     (reject,) = rejects_of(out, REFS)
     assert (reject["reason"], reject["row"]) == ("file_unreadable", 0)

@@ -13,16 +13,15 @@ from __future__ import annotations
 import io
 import json
 import os
-import resource
 import shutil
 import subprocess
-import sys
 import tarfile
 from collections.abc import Callable
 from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
+from cli_runs import MAX_RSS_MIB, run
 from PIL import Image
 
 from tio_data.errors import TioDataError
@@ -37,16 +36,11 @@ needs_fifo = pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="os.mkfifo una
 
 
 def cli(*args: str | Path, timeout: float = TIMEOUT) -> subprocess.CompletedProcess[str]:
-    proc = subprocess.run(
-        [sys.executable, "-m", "tio_data.cli", *map(str, args)],
-        capture_output=True,
-        text=True,
-        cwd=REPO,
-        timeout=timeout,
-        env={**os.environ, "PYTHONPATH": str(REPO)},
-    )
-    assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
+    """The real CLI: no traceback, no byte of the marker beside the build, under 1 GB."""
+    result = run(*map(str, args), timeout=timeout, env={**os.environ, "PYTHONPATH": str(REPO)})
+    proc = result.proc
     assert MARKER not in proc.stdout + proc.stderr
+    assert result.max_rss_mib < MAX_RSS_MIB, f"a tool's peak RSS was {result.max_rss_mib:.0f} MiB"
     return proc
 
 
@@ -156,11 +150,6 @@ def bomb_jpeg(width: int, height: int) -> bytes:
     return bytes(data)
 
 
-def check_rss() -> None:
-    peak_kb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    assert peak_kb < 1_000_000, f"a tool's peak RSS was {peak_kb / 1e3:.0f} MB"
-
-
 def run_tools(out: Path, tmp: Path) -> dict[str, subprocess.CompletedProcess[str]]:
     procs = {
         "validate": cli("validate", out),
@@ -170,7 +159,6 @@ def run_tools(out: Path, tmp: Path) -> dict[str, subprocess.CompletedProcess[str
         "inspect": cli("inspect", out, "--html", tmp / "report.html"),
         "summary": cli("summary", out),
     }
-    check_rss()
     return procs
 
 

@@ -49,7 +49,13 @@ MAX_MANIFEST_BYTES = 64 << 20  # a full TiO build's manifest is about 1 MB
 # A stored image is at most limits.max_image_bytes (64 MiB by default); a group's JSON, an
 # image's samples, is a few hundred KB: no legitimate member comes near this.
 MAX_MEMBER_BYTES = 128 << 20
-MAX_JSON_MEMBER_BYTES = 16 << 20  # parsed in full: bounds what json.loads may build
+# A JSON member is parsed whole. A build writes samples of up to about 6x
+# limits.max_record_bytes (the record in its dialog, its context and its target; quotes
+# escaped), and a grouped item holds an image's samples: the byte bound is the members'.
+# What json.loads builds is bounded by the values it holds (a "," or ":" before each
+# but the first of a container): a build's sample holds a few hundred.
+MAX_JSON_MEMBER_BYTES = MAX_MEMBER_BYTES
+MAX_JSON_MEMBER_VALUES = 4_000_000
 MAX_IMAGE_PIXELS = 100_000_000  # limits.max_image_pixels' default: no stored image is larger
 FILE_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]*$")
 MEMBER_RE = re.compile(r"^(?P<key>[A-Za-z0-9_-]+)\.(?P<ext>jpg|json)$")
@@ -205,8 +211,8 @@ def _check_names(path: Path, manifest: dict[str, Any]) -> None:
 
 def member_problem(member: tarfile.TarInfo) -> str | None:
     """Why a shard's member is not one a build writes (checked from its header alone,
-    before its data is read), or None. A JSON member is at most
-    :data:`MAX_JSON_MEMBER_BYTES` (it is parsed whole), an image :data:`MAX_MEMBER_BYTES`."""
+    before its data is read), or None: a member is at most :data:`MAX_MEMBER_BYTES`
+    (:func:`read_member` also bounds a JSON member's values)."""
     if not member.isreg():
         kind = "a symlink" if member.issym() else "a hardlink" if member.islnk() else "not a file"
         return f"member {member.name!a} is {kind}"
@@ -230,6 +236,12 @@ def read_member(tar: tarfile.TarFile, member: tarfile.TarInfo) -> bytes:
     data = fh.read(member.size + 1)
     if len(data) != member.size:
         raise tarfile.ReadError(f"member {member.name!a} is truncated")
+    if member.name.endswith(".json"):
+        values = data.count(b",") + data.count(b":")
+        if values > MAX_JSON_MEMBER_VALUES:
+            raise tarfile.ReadError(
+                f"member {member.name!a} holds more than {MAX_JSON_MEMBER_VALUES} JSON values"
+            )
     return data
 
 

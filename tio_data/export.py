@@ -394,7 +394,7 @@ def _write_meta(
     parquet, stats = f"{stem}.parquet", f"{stem}.stats.json"
     try:  # the parquet is not hashed by the manifest: checked against the shard it was read
         with open_build_file(src, parquet) as fh:
-            table = pq.ParquetFile(fh).read()  # read_table would import pyarrow.dataset
+            table = pq.ParquetFile(fh).read(use_threads=False)  # as inspect_report._wanted_keys
         keys = table.column("key").to_pylist()
     except FileNotFoundError:
         raise ExportError(f"{src / parquet}: missing (every shard has its parquet)") from None

@@ -152,7 +152,10 @@ def _first_keys(
     """The keys of the parquet ``name`` whose task still wants samples (``left`` counts
     down), as ``{sample key: tar key prefix}``."""
     with open_build_file(out, name) as fh:
-        table = pq.ParquetFile(fh).read(columns=["key", "task", "image_source_sha256"])
+        # no reader threads: a pool thread on a Python file could outlive an error exit
+        table = pq.ParquetFile(fh).read(
+            columns=["key", "task", "image_source_sha256"], use_threads=False
+        )
     keys: dict[str, str] = {}
     for key, task, sha in zip(
         table.column("key").to_pylist(),

@@ -565,7 +565,7 @@ def _check_parquet(build: _Build, out: Path, shard: _Shard) -> None:
                 rows = pf.metadata.num_rows
                 report.add(path.name, f"{rows} rows, the shard holds {shard.samples} samples")
                 return
-            table = pf.read()
+            table = pf.read(use_threads=False)  # as inspect_report._wanted_keys
     except BuildFolderError as exc:
         report.add(path.name, str(exc))
         return

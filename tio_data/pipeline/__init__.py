@@ -41,6 +41,7 @@ from tio_data.tokens import TokenCounter, resolve_tokenizer
 __all__ = [
     "BuildError",
     "BuildResult",
+    "EmptyTrainingSplitError",
     "ExecutorSpec",
     "prepare_context",
     "run_build",
