@@ -1,20 +1,22 @@
 """The real CLI in a subprocess, as the hostile-input tests run it.
 
 Every run checks what the build promises whatever its input: no traceback, and an exit 2 is
-exactly one ``error:`` line, and gives the peak RSS of that run's processes (``wait4`` on the
-child: the largest of it and the workers it waited for; ``RUSAGE_CHILDREN`` would be the
-largest child of the whole test session). :func:`trimmed_recipe` is ``full.yaml`` with only
-the sources a case needs.
+exactly one ``error:`` line, and gives the peak RSS of that run's processes: ``wait4`` on
+the CLI, the largest of it and the workers it waited for, as a small launcher process sees
+it. Linux carries a process's RSS at ``fork`` into its child's ``ru_maxrss`` across
+``exec``, so a CLI forked straight from a test session grown to 1.4 GB would report 1.4 GB
+(and ``RUSAGE_CHILDREN`` is the largest child of the whole session). :func:`trimmed_recipe`
+is ``full.yaml`` with only the sources a case needs.
 """
 
 from __future__ import annotations
 
+import json
 import os
-import resource
+import signal
 import subprocess
 import sys
 import tempfile
-import time
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -77,39 +79,50 @@ class Run:
         return [line for line in self.proc.stderr.splitlines() if line.startswith("error:")]
 
 
+# Runs ARGV[2:], then writes [exit code, ru_maxrss in KiB] to ARGV[1]: a fresh interpreter
+# importing nothing heavy, so its children inherit a small RSS at fork.
+_LAUNCHER = (
+    "import json, os, subprocess, sys\n"
+    "child = subprocess.Popen(sys.argv[2:])\n"
+    "_, status, usage = os.wait4(child.pid, 0)\n"
+    "with open(sys.argv[1], 'w') as fh:\n"
+    "    json.dump([os.waitstatus_to_exitcode(status), usage.ru_maxrss], fh)\n"
+)
+
+
 def run(*args: str, timeout: float = TIMEOUT, env: dict[str, str] | None = None) -> Run:
     """``tio-data ARGS``: exit 0, 1 or 2, never a traceback; exit 2 is one ``error:`` line."""
-    with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
-        child = subprocess.Popen([*CLI, *args], stdout=out, stderr=err, cwd=REPO, env=env)
-        try:
-            _, status, usage = _wait4(child.pid, timeout)
-        except subprocess.TimeoutExpired:
-            child.kill()
-            os.wait4(child.pid, 0)
-            raise
-        child.returncode = os.waitstatus_to_exitcode(status)
-        out.seek(0)
-        err.seek(0)
-        stdout, stderr = out.read().decode(errors="replace"), err.read().decode(errors="replace")
-    proc = subprocess.CompletedProcess(child.args, child.returncode, stdout, stderr)
+    with tempfile.TemporaryDirectory(prefix="cli-run-") as tmp:
+        result = Path(tmp) / "result.json"
+        out, err = Path(tmp) / "stdout", Path(tmp) / "stderr"
+        with open(out, "wb") as stdout, open(err, "wb") as stderr:
+            launcher = subprocess.Popen(
+                [sys.executable, "-c", _LAUNCHER, str(result), *CLI, *args],
+                stdout=stdout,
+                stderr=stderr,
+                cwd=REPO,
+                env=env,
+                start_new_session=True,  # a timeout kills the launcher and the CLI together
+            )
+            try:
+                launcher.wait(timeout)
+            except subprocess.TimeoutExpired:
+                os.killpg(launcher.pid, signal.SIGKILL)
+                launcher.wait()
+                raise
+        returncode, max_rss_kib = json.loads(result.read_text())
+        proc = subprocess.CompletedProcess(
+            [*CLI, *args],
+            returncode,
+            out.read_text(errors="replace"),
+            err.read_text(errors="replace"),
+        )
     assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
     assert proc.returncode in (0, 1, 2), (proc.returncode, proc.stderr[-3000:])
     if proc.returncode == 2:
         lines = [line for line in proc.stderr.splitlines() if line.strip()]
         assert len(lines) == 1 and lines[0].startswith("error: "), proc.stderr[-3000:]
-    return Run(proc, usage.ru_maxrss / 1024)
-
-
-def _wait4(pid: int, timeout: float) -> tuple[int, int, resource.struct_rusage]:
-    """``os.wait4`` with a deadline (polling: wait4 has no timeout of its own)."""
-    deadline = time.monotonic() + timeout
-    while True:
-        reaped, status, usage = os.wait4(pid, os.WNOHANG)
-        if reaped:
-            return reaped, status, usage
-        if time.monotonic() > deadline:
-            raise subprocess.TimeoutExpired([str(pid)], timeout)
-        time.sleep(0.02)
+    return Run(proc, max_rss_kib / 1024)
 
 
 def run_cli(

@@ -94,6 +94,7 @@ from tio_data.pipeline.outdir import (
 )
 from tio_data.pipeline.stages import SHARD_META_SCHEMA, ShardStats
 from tio_data.pipeline.workdir import WorkDir
+from tio_data.readers import parquet_file
 from tio_data.shards import ShardWriter
 
 EXPORT_VERSION = "1.1.0"  # of this folder layout and ExportManifest (1.1: dataset card)
@@ -394,7 +395,7 @@ def _write_meta(
     parquet, stats = f"{stem}.parquet", f"{stem}.stats.json"
     try:  # the parquet is not hashed by the manifest: checked against the shard it was read
         with open_build_file(src, parquet) as fh:
-            table = pq.ParquetFile(fh).read(use_threads=False)  # as inspect_report._wanted_keys
+            table = parquet_file(fh).read()  # read_table would import pyarrow.dataset
         keys = table.column("key").to_pylist()
     except FileNotFoundError:
         raise ExportError(f"{src / parquet}: missing (every shard has its parquet)") from None

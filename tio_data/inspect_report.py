@@ -30,7 +30,6 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 import pyarrow as pa
-import pyarrow.parquet as pq
 from PIL import Image, ImageDraw, ImageFont, ImageOps
 from pydantic import ValidationError
 
@@ -55,6 +54,7 @@ from tio_data.inspect_plots import (
     read_distributions,
     stacked_bars_svg,
 )
+from tio_data.readers import parquet_file
 from tio_data.schema import Reject, Sample
 
 DEFAULT_PER_TASK = 8
@@ -152,10 +152,7 @@ def _first_keys(
     """The keys of the parquet ``name`` whose task still wants samples (``left`` counts
     down), as ``{sample key: tar key prefix}``."""
     with open_build_file(out, name) as fh:
-        # no reader threads: a pool thread on a Python file could outlive an error exit
-        table = pq.ParquetFile(fh).read(
-            columns=["key", "task", "image_source_sha256"], use_threads=False
-        )
+        table = parquet_file(fh).read(columns=["key", "task", "image_source_sha256"])
     keys: dict[str, str] = {}
     for key, task, sha in zip(
         table.column("key").to_pylist(),

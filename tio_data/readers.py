@@ -52,6 +52,7 @@ __all__ = [
     "iter_parquet_rows",
     "json_lines_size_hint",
     "parquet_columns",
+    "parquet_file",
     "strip_utf8_bom",
 ]
 
@@ -607,6 +608,17 @@ def _parts(chunk: bytes, max_lines: int) -> Iterator[tuple[bytes, np.ndarray]]:
 # --------------------------------------------------------------------------- parquet
 
 
+def parquet_file(fh: BinaryIO, **options: Any) -> pq.ParquetFile:
+    """pyarrow's reader on a file already opened and checked (``open_regular``), through a
+    native file of its own, never the Python file object: pyarrow's IO threads would hold
+    that object and take the GIL to release it, so a process exiting on an error while one
+    does aborts ("terminate called without an active exception", exit 134: 1 in 30 error
+    exits of ``tio-data inspect``). ``/proc/self/fd`` reopens the same file, not its name."""
+    proc = f"/proc/self/fd/{fh.fileno()}"
+    source = pa.OSFile(proc) if os.path.exists(proc) else pa.BufferReader(fh.read())
+    return pq.ParquetFile(source, **options)
+
+
 def parquet_columns(path: Path) -> list[str]:
     """The top-level column names of a parquet file.
 
@@ -617,7 +629,7 @@ def parquet_columns(path: Path) -> list[str]:
     let :func:`iter_parquet_rows` produce the ``file_unreadable`` item.
     """
     with open_regular(path) as fh:
-        return list(pq.ParquetFile(fh).schema_arrow.names)
+        return list(parquet_file(fh).schema_arrow.names)
 
 
 def _fixed_width(t: pa.DataType) -> int | None:
@@ -772,7 +784,7 @@ def iter_parquet_rows(
         return
     with fh:
         try:
-            pf = pq.ParquetFile(fh, buffer_size=_READ_CHUNK)
+            pf = parquet_file(fh, buffer_size=_READ_CHUNK)
             groups = [pf.metadata.row_group(g).num_rows for g in range(pf.num_row_groups)]
         # ArrowInvalid (not parquet, truncated, corrupt footer), ArrowIOError / OSError (the
         # read itself failed): nothing of the file can be read

@@ -44,7 +44,6 @@ from typing import Any
 
 import polars as pl
 import pyarrow as pa
-import pyarrow.parquet as pq
 from PIL import Image
 from pydantic import ValidationError
 
@@ -74,6 +73,7 @@ from tio_data.grouped import GROUP_KEY_RE
 from tio_data.images import sniff_format
 from tio_data.leakage import EvaluationSet, find_leaks
 from tio_data.pipeline.stages import SHARD_META_SCHEMA, ShardStats
+from tio_data.readers import parquet_file
 from tio_data.schema import ExportedImageGroup, ExportedSample, ImageGroup, Sample, SampleImage
 from tio_data.shards import SAMPLE_EXTENSIONS
 
@@ -560,12 +560,12 @@ def _check_parquet(build: _Build, out: Path, shard: _Shard) -> None:
         return
     try:
         with open_build_file(out, path.name) as fh:
-            pf = pq.ParquetFile(fh)
+            pf = parquet_file(fh)
             if pf.metadata.num_rows != shard.samples and shard.count_known:
                 rows = pf.metadata.num_rows
                 report.add(path.name, f"{rows} rows, the shard holds {shard.samples} samples")
                 return
-            table = pf.read(use_threads=False)  # as inspect_report._wanted_keys
+            table = pf.read()
     except BuildFolderError as exc:
         report.add(path.name, str(exc))
         return
