@@ -39,10 +39,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from tio_data import jpeg_codec
-from tio_data.demo.photos import DemoImages, Family, render_photo
-from tio_data.demo.scene import _ImageSpec
-from tio_data.images import (
+from tio_data.core.images import (
     RESIZE_FILTER,
     ImageInfo,
     ImageTransform,
@@ -51,6 +48,9 @@ from tio_data.images import (
     inspect_image,
     prepare_shard_image,
 )
+from tio_data.demo.photos import DemoImages, Family, render_photo
+from tio_data.demo.scene import _ImageSpec
+from tio_data.io import jpeg_codec
 
 MAX_SIDE = 512
 QUALITY = 90

@@ -256,8 +256,8 @@ def reencode_section(
 ) -> dict[str, Callable[..., dict[str, Any]]]:
     """Re-encode builds (1 worker) alternating with the bare codec loop (the build's codec)
     and the naive loop over the distinct images the first build stored."""
-    from tio_data.images import ImageTransform
-    from tio_data.recipe import ImagesSpec
+    from tio_data.config.recipe import ImagesSpec
+    from tio_data.core.images import ImageTransform
 
     spec = VARIANTS["reencode"]["images"]
     codec = ImageTransform.from_spec(ImagesSpec(**spec)).codec

@@ -132,7 +132,7 @@ def bare(args: argparse.Namespace) -> dict[str, Any]:
     import numpy as np
     from PIL import Image
 
-    from tio_data.images import RESIZE_FILTER, dct_reduction, fitted_size
+    from tio_data.core.images import RESIZE_FILTER, dct_reduction, fitted_size
 
     paths = _paths(args)
     started = time.perf_counter()
@@ -166,7 +166,7 @@ def bare(args: argparse.Namespace) -> dict[str, Any]:
 def naive(args: argparse.Namespace) -> dict[str, Any]:
     from PIL import Image
 
-    from tio_data.images import RESIZE_FILTER, fitted_size
+    from tio_data.core.images import RESIZE_FILTER, fitted_size
 
     paths = _paths(args)
     started = time.perf_counter()

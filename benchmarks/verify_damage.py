@@ -41,15 +41,15 @@ from dataclasses import dataclass
 
 from PIL import Image
 
-from tio_data.demo.photos import DemoImages, render_photo
-from tio_data.demo.scene import _ImageSpec
-from tio_data.images import (
+from tio_data.core.images import (
     ImageError,
     ImageTransform,
     inspect_image,
     prepare_shard_image,
     verify_image,
 )
+from tio_data.demo.photos import DemoImages, render_photo
+from tio_data.demo.scene import _ImageSpec
 
 MAX_PIXELS = 100_000_000  # the recipe's default limits.max_image_pixels
 PHOTO_SIZE = (640, 480)  # COCO's

@@ -16,7 +16,7 @@ import pytest
 from moto.moto_server import werkzeug_app
 from werkzeug.serving import make_server
 
-from tio_data import object_store
+from tio_data.pipeline import object_store
 
 WsgiApp = Callable[[dict[str, Any], Any], Any]
 

@@ -25,9 +25,11 @@ from PIL import Image
 
 from tio_data.adapters import get_adapter
 from tio_data.adapters.base import Adapter, ReadContext, SourceNotFoundError
+from tio_data.config.recipe import SourceSpec
+from tio_data.core.images import embedded_path, to_shard_jpeg, verify_image
+from tio_data.core.schema import GroundingGame, Reject
 from tio_data.errors import TioDataError, UnknownNameError
-from tio_data.images import embedded_path, to_shard_jpeg, verify_image
-from tio_data.readers import (
+from tio_data.io.readers import (
     BadItem,
     JsonLine,
     ParquetRow,
@@ -35,8 +37,6 @@ from tio_data.readers import (
     iter_json_lines,
     iter_parquet_rows,
 )
-from tio_data.recipe import SourceSpec
-from tio_data.schema import GroundingGame, Reject
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "real-samples"
 MAX_PIXELS = 100_000_000
@@ -1220,7 +1220,7 @@ def test_the_record_boundary_gives_each_failure_its_reason(tmp_path: Path) -> No
     """What one record makes Python raise is that record's reject, with a reason per kind;
     anything else (a bug, an interrupt) propagates."""
     from tio_data.adapters.base import InputFile
-    from tio_data.schema import Provenance
+    from tio_data.core.schema import Provenance
 
     adapter = make_adapter("guesswhat", tmp_path, "gw")
     ctx = ReadContext(sources_root=tmp_path, images_dir=tmp_path / "img")

@@ -1,4 +1,4 @@
-"""The box languages of other grounding models (tio_data.boxes.BOX_FORMATS), on goldens
+"""The box languages of other grounding models (tio_data.core.boxes.BOX_FORMATS), on goldens
 worked out by hand from each model's own published processing code (the file is cited
 above each table: repository, path, commit), then a property test: decoding an encoded
 box gives the box back within the format's quantization, on any image shape.
@@ -14,7 +14,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tio_data.boxes import (
+from tio_data.core.boxes import (
     BOX_FORMATS,
     BoxError,
     TokenParseError,

@@ -15,7 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from PIL import Image, ImageDraw, ImageOps
 
-from tio_data.boxes import (
+from tio_data.core.boxes import (
     CLIP_HIGH,
     CLIP_LOW,
     DEFAULT_BORDER_TOLERANCE_PX,

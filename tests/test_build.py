@@ -14,7 +14,7 @@ import pytest
 from tio_data.demo import GUESSWHAT_GAMES, write_demo_sources
 from tio_data.pipeline import BuildError, run_build
 from tio_data.pipeline import write as write_stage
-from tio_data.validate import validate_build
+from tio_data.tools.validate import validate_build
 
 REPO = Path(__file__).resolve().parents[1]
 IVG = REPO / "recipes" / "ivg.yaml"
@@ -721,8 +721,8 @@ def test_the_post_build_leak_check_fails_the_build(
     import importlib
 
     from tio_data.errors import TioDataError
-    from tio_data.files import sha256_file
-    from tio_data.leakage import EvaluationSet
+    from tio_data.io.files import sha256_file
+    from tio_data.outputs.leakage import EvaluationSet
 
     train_id = next(s["json"]["image"]["global_id"] for s in _samples(built, "train"))
     real_read = EvaluationSet.read
@@ -756,7 +756,7 @@ def test_the_post_build_leak_check_fails_the_build(
 def test_split_names_are_checked_against_the_sources(sources: Path, tmp_path: Path) -> None:
     """A typo never excludes nothing silently: unknown names, and source splits that are
     neither train nor evaluation, are errors before any reading."""
-    from tio_data.recipe import RecipeError
+    from tio_data.config.recipe import RecipeError
 
     base = IVG.read_text()
     cases = {
@@ -785,8 +785,8 @@ def test_expanded_samples_carry_their_probability_under_tios_draw(
     import random
     from collections import Counter, defaultdict
 
+    from tio_data.core.schema import GroundingGame, ImageRef, ObjectAnn, Provenance, Utterance
     from tio_data.prompts import get_task
-    from tio_data.schema import GroundingGame, ImageRef, ObjectAnn, Provenance, Utterance
 
     recipe = _small_shards_recipe(
         tmp_path, **{"round_total_to: 512": "round_total_to: 1", "draw: random": "draw: expand"}

@@ -19,11 +19,11 @@ from PIL import Image
 
 from tio_data.adapters import get_adapter
 from tio_data.adapters.base import Adapter, ReadContext, SourceNotFoundError
+from tio_data.config.recipe import SourceSpec
+from tio_data.core.schema import Caption, ImageRef, Provenance, Reject
 from tio_data.demo.cc_sbu_align import CC_SBU_IMAGES, write_cc_sbu_align
 from tio_data.demo.writers import _Run
 from tio_data.prompts import Draw, RenderOptions, get_task
-from tio_data.recipe import SourceSpec
-from tio_data.schema import Caption, ImageRef, Provenance, Reject
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "real-samples"
 

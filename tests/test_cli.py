@@ -11,7 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from tio_data.cli import app
-from tio_data.schema_export import stale_schemas
+from tio_data.tools.json_schemas import stale_schemas
 
 REPO = Path(__file__).resolve().parents[1]
 IVG = REPO / "recipes" / "ivg.yaml"

@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 from cli_runs import MAX_RSS_MIB, cli_build, run_cli, trimmed_recipe
 
-from tio_data.validate import validate_build
+from tio_data.tools.validate import validate_build
 
 REPO = Path(__file__).resolve().parents[1]
 TIMEOUT = 60  # seconds: a hang fails the test instead of blocking the suite

@@ -14,6 +14,8 @@ import pytest
 
 from tio_data.adapters import get_adapter
 from tio_data.adapters.base import ReadContext, SourceNotFoundError
+from tio_data.config.recipe import SourceSpec
+from tio_data.core.schema import Detection, ImageRef, ObjectAnn, Provenance, Reject
 from tio_data.demo.coco_instances import (
     COCO_INSTANCES_IMAGES,
     ID_START,
@@ -25,9 +27,7 @@ from tio_data.demo.writers import _Run
 from tio_data.errors import TioDataError
 from tio_data.pipeline import run_build
 from tio_data.prompts import Draw, RenderOptions, get_task
-from tio_data.recipe import SourceSpec
-from tio_data.schema import Detection, ImageRef, ObjectAnn, Provenance, Reject
-from tio_data.validate import validate_build
+from tio_data.tools.validate import validate_build
 
 EXISTENCE = get_task("coco_existence")
 SRC = ' \n#instruction: {}\n#context: ""'

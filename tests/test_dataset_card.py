@@ -1,4 +1,4 @@
-"""The build folder as a dataset the hub tooling reads (tio_data.dataset_card): the card's
+"""The build folder as a dataset the hub tooling reads (tio_data.outputs.dataset_card): the card's
 YAML, ``datasets.load_dataset(OUT)`` on every split with images and boxes (per-sample and
 grouped), a shard whose first samples all come from one source, the shard lists and
 patterns, the wids index and its random access, the card's own loading snippets."""
@@ -15,7 +15,8 @@ from typing import Any
 import pytest
 import yaml
 
-from tio_data.dataset_card import (
+from tio_data.io.shard_writer import ShardWriter
+from tio_data.outputs.dataset_card import (
     CARD,
     card_features,
     shard_pattern,
@@ -25,7 +26,6 @@ from tio_data.dataset_card import (
     write_hub_files,
 )
 from tio_data.pipeline import run_build
-from tio_data.shards import ShardWriter
 
 datasets = pytest.importorskip("datasets")
 
@@ -126,7 +126,7 @@ def test_card_yaml_parses_and_lists_every_shard(per_sample: Path) -> None:
 
     data = DatasetCard.load(per_sample / CARD).data
     assert MetadataConfigs.from_dataset_card_data(data)["default"]["data_files"]
-    from tio_data.hf_features import sample_features
+    from tio_data.outputs.hf_features import sample_features
 
     assert DatasetInfosDict.from_dataset_card_data(data)["default"].features == sample_features()
 
@@ -193,7 +193,7 @@ def rows_equal_tar(ds: Any, items: list[tuple[str, dict[str, bytes]]]) -> None:
 def test_load_dataset_returns_every_split_with_images_and_boxes(
     per_sample: Path, tmp_path: Path
 ) -> None:
-    from tio_data.hf_features import sample_features
+    from tio_data.outputs.hf_features import sample_features
 
     m = manifest_of(per_sample)
     ds = load(per_sample, tmp_path / "hf")

@@ -21,7 +21,7 @@ from PIL import Image
 
 from tio_data.demo import DemoImages, category_colour, write_demo_sources
 from tio_data.pipeline import run_build
-from tio_data.validate import validate_build
+from tio_data.tools.validate import validate_build
 
 REPO = Path(__file__).resolve().parents[1]
 PHOTO = DemoImages(style="photo")

@@ -26,11 +26,11 @@ import pytest
 import ray
 import yaml
 
-from tio_data import files
 from tio_data.errors import InputDriftError
+from tio_data.io import files
 from tio_data.pipeline import BuildError, run_build
-from tio_data.pipeline.executor import ExecutorSpec, executor_session, run_tasks
-from tio_data.ray_executor import MAX_RETRIES, _run_task, output_environment
+from tio_data.pipeline.executors import ExecutorSpec, executor_session, run_tasks
+from tio_data.pipeline.executors.ray import MAX_RETRIES, _run_task, output_environment
 
 REPO = Path(__file__).resolve().parents[1]
 RAY2 = ExecutorSpec("ray", workers=2)
@@ -282,7 +282,7 @@ OTHER_CODE_DRIVER = textwrap.dedent(
     sys.path.insert(0, sys.argv[1])  # this driver's tio_data: an edited copy
     import tio_data
     from tio_data.pipeline import BuildError
-    from tio_data.pipeline.executor import ExecutorSpec, run_tasks
+    from tio_data.pipeline.executors import ExecutorSpec, run_tasks
     assert tio_data.__file__.startswith(sys.argv[1])
     spec = ExecutorSpec("ray", workers=2, ray_address=sys.argv[2])
     try:
@@ -297,9 +297,9 @@ def test_nodes_running_other_tio_data_code_are_refused(ray_address: str, tmp_pat
     """A driver whose tio-data has one edited file (same version number) joins the
     module's cluster, whose workers import the installed tio-data: its tasks refuse."""
     copy = tmp_path / "checkout"
-    shutil.copytree(Path(files.__file__).parent, copy / "tio_data",
+    shutil.copytree(Path(files.__file__).parents[1], copy / "tio_data",
                     ignore=shutil.ignore_patterns("__pycache__"))  # fmt: skip
-    with open(copy / "tio_data" / "text.py", "a") as fh:
+    with open(copy / "tio_data" / "core" / "text.py", "a") as fh:
         fh.write("\n# an edit on the driver's machine only\n")
     proc = subprocess.run(
         [sys.executable, "-c", OTHER_CODE_DRIVER, str(copy), ray_address],
@@ -331,7 +331,7 @@ def test_temporary_names_are_unique_per_host_and_process(monkeypatch: pytest.Mon
         names.add(tmp.name)
     assert len(names) == 3  # same host, same pid, new attempt: still another name
     child = subprocess.run(
-        [sys.executable, "-c", "from pathlib import Path; from tio_data.files import tmp_path; "
+        [sys.executable, "-c", "from pathlib import Path; from tio_data.io.files import tmp_path; "
          "print(tmp_path(Path('/out/train-000000.tar')).name)"],
         capture_output=True, text=True, check=True,
     ).stdout.strip()  # fmt: skip
@@ -384,7 +384,7 @@ WITHOUT_RAY = textwrap.dedent(
     import sys
     sys.modules["ray"] = None  # as if Ray were not installed: import ray raises ImportError
     from tio_data.pipeline import BuildError
-    from tio_data.pipeline.executor import ExecutorSpec, run_tasks
+    from tio_data.pipeline.executors import ExecutorSpec, run_tasks
     try:
         run_tasks(print, None, 1, executor=ExecutorSpec("ray"), desc="scan", unit="records")
     except BuildError as exc:
@@ -416,7 +416,7 @@ def test_the_ray_executor_without_ray_says_what_to_install() -> None:
 
 _SLOW_POOL = """
 import sys, time
-from tio_data.pipeline.executor import ExecutorSpec, run_tasks
+from tio_data.pipeline.executors import ExecutorSpec, run_tasks
 
 def slow(ctx, index):
     time.sleep(60)
@@ -484,7 +484,7 @@ def _state(pid: int) -> str:
 _KILLED_PARENT = """
 import ctypes, os, sys, time
 from pathlib import Path
-from tio_data.pipeline.executor import ExecutorSpec, run_tasks
+from tio_data.pipeline.executors import ExecutorSpec, run_tasks
 
 
 def task(folder, i):

@@ -23,14 +23,14 @@ import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
-import tio_data.export as export_module
-from tio_data.boxes import BOX_FORMATS, bins_to_normalized, normalized_to_pixel
+import tio_data.tools.box_language as export_module
 from tio_data.cli import app
+from tio_data.core.boxes import BOX_FORMATS, bins_to_normalized, normalized_to_pixel
 from tio_data.errors import UnknownNameError
-from tio_data.export import ExportError, export_build, rewrite_text
+from tio_data.io.shard_writer import ShardWriter
 from tio_data.pipeline import run_build
-from tio_data.shards import ShardWriter
-from tio_data.validate import validate_build
+from tio_data.tools.box_language import ExportError, export_build, rewrite_text
+from tio_data.tools.validate import validate_build
 
 REPO = Path(__file__).resolve().parents[1]
 TIO_SPAN = re.compile(r"<bin_(\d+)> <bin_(\d+)> <bin_(\d+)> <bin_(\d+)>")

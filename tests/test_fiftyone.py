@@ -33,10 +33,10 @@ import pytest
 from PIL import Image
 from typer.testing import CliRunner
 
-from tio_data import fiftyone_export
 from tio_data.cli import app
-from tio_data.fiftyone_export import FiftyOneExportError, load_into_fiftyone, media_path
 from tio_data.pipeline import run_build
+from tio_data.tools import fiftyone_dataset as fiftyone_export
+from tio_data.tools.fiftyone_dataset import FiftyOneExportError, load_into_fiftyone, media_path
 
 # FiftyOne's own imports warn (strawberry, mongoengine): not this project's to fix.
 pytestmark = [

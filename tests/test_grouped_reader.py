@@ -1,4 +1,4 @@
-"""Grouped storage: the reader (tio_data.grouped) and its validation.
+"""Grouped storage: the reader (tio_data.outputs.shard_reader) and its validation.
 
 A per-sample demo build is regrouped here into grouped shards (each shard's samples
 gathered by image into ImageGroup items, written with the project's ShardWriter, the
@@ -25,8 +25,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from tio_data.files import dumps, write_json
-from tio_data.grouped import (
+from tio_data.core.schema import SCHEMA_VERSION, ImageGroup, Sample
+from tio_data.io.files import dumps, write_json
+from tio_data.io.shard_writer import ShardWriter
+from tio_data.outputs.shard_reader import (
     GroupedShardError,
     ShardReader,
     expand_groups,
@@ -36,9 +38,7 @@ from tio_data.grouped import (
 )
 from tio_data.pipeline import run_build
 from tio_data.pipeline.stages import SHARD_META_SCHEMA
-from tio_data.schema import SCHEMA_VERSION, ImageGroup, Sample
-from tio_data.shards import ShardWriter
-from tio_data.validate import PARQUET_COLUMNS, validate_build
+from tio_data.tools.validate import PARQUET_COLUMNS, validate_build
 
 REPO = Path(__file__).resolve().parents[1]
 IVG = REPO / "recipes" / "ivg.yaml"
@@ -325,7 +325,7 @@ def test_a_count_that_disagrees_with_the_grouped_shard_is_one_problem(
 def test_validation_decodes_each_image_of_a_grouped_build_once(
     build: str, monkeypatch: pytest.MonkeyPatch, request: pytest.FixtureRequest
 ) -> None:
-    from tio_data import validate
+    from tio_data.tools import validate
 
     grouped = request.getfixturevalue(build)
 
@@ -493,7 +493,7 @@ def test_a_dataloader_with_two_workers_over_one_shard_yields_every_sample_once(
 ) -> None:
     from torch.utils.data import DataLoader
 
-    from tio_data.grouped import ShardSamples
+    from tio_data.outputs.shard_reader import ShardSamples
 
     build = request.getfixturevalue(name)
     assert len(split_shards(build, "test")) == 1
@@ -508,7 +508,7 @@ def test_ranks_and_workers_cover_every_sample_once(grouped: Path) -> None:
     """2 ranks x 2 workers over 6 shards (by shard) and over the one test shard (by item)."""
     from torch.utils.data import DataLoader
 
-    from tio_data.grouped import ShardSamples
+    from tio_data.outputs.shard_reader import ShardSamples
 
     for split in ("train", "test"):
         got: Counter[str] = Counter()
@@ -524,7 +524,7 @@ def test_ranks_and_workers_cover_every_sample_once(grouped: Path) -> None:
 def test_shard_samples_transform_and_pickle(grouped: Path) -> None:
     """A spawned worker gets the dataset pickled: the class is found by name, and the
     rank travels with it."""
-    from tio_data.grouped import ShardSamples
+    from tio_data.outputs.shard_reader import ShardSamples
 
     ds = ShardSamples(grouped, "test", rank=1, world_size=2, transform=len)
     copy = pickle.loads(pickle.dumps(ds))
@@ -539,7 +539,7 @@ def test_shard_samples_transform_and_pickle(grouped: Path) -> None:
 def test_the_reader_imports_without_torch() -> None:
     code = (
         "import sys; sys.modules['torch'] = None\n"
-        "import tio_data.grouped as g, tio_data.validate\n"
+        "import tio_data.outputs.shard_reader as g, tio_data.tools.validate\n"
         "try:\n    g.ShardSamples\nexcept ImportError as e:\n    print(e)\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

@@ -35,7 +35,7 @@ from PIL import Image, ImageOps
 
 from tio_data.demo import hostile as h
 from tio_data.demo.hostile import GuessWhatFile, InvigFile, NewIds, Planted
-from tio_data.validate import validate_build
+from tio_data.tools.validate import validate_build
 
 REPO = Path(__file__).resolve().parents[1]
 IVG = REPO / "recipes" / "ivg.yaml"
@@ -544,7 +544,7 @@ def test_sixteen_bit_png_is_converted_not_whitened(records: Built, case: str) ->
 
 @pytest.mark.parametrize("case", ["gw_exif6_box_in_stored_frame", "gw_exif6_box_in_viewed_frame"])
 def test_exif_rotated_jpeg_is_stored_turned_with_its_box(records: Built, case: str) -> None:
-    from tio_data.boxes import box_to_tokens
+    from tio_data.core.boxes import box_to_tokens
 
     p = records.planted[case]
     samples = check_used(records, case)
@@ -1036,7 +1036,7 @@ def test_recipe_mistake_is_one_error_line(
 
 
 def test_billion_laughs_recipe_is_refused_fast(demo_sources: Path, tmp_path: Path) -> None:
-    from tio_data.recipe import RecipeError, load_recipe
+    from tio_data.config.recipe import RecipeError, load_recipe
 
     recipe = tmp_path / "laughs.yaml"
     recipe.write_text(IVG.read_text() + h.billion_laughs_yaml())

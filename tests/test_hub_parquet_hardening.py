@@ -4,7 +4,7 @@ everywhere, nested nulls, huge strings and lists (over ``limits.max_record_bytes
 inf/nan boxes, a corrupt row group, or whose columns have the wrong types. Each bad row
 is a reject at its row with its reason and the rest of the file is read; a file whose
 schema is not the layout stops the build with one ``error:`` line (the schema-drift rule,
-``limits.max_invalid_share``). Unit tests of :func:`tio_data.readers.iter_parquet_rows`
+``limits.max_invalid_share``). Unit tests of :func:`tio_data.io.readers.iter_parquet_rows`
 pin the reader's side.
 """
 
@@ -22,7 +22,7 @@ import pyarrow.parquet as pq
 import pytest
 from cli_runs import MAX_RSS_MIB, cli_build
 
-from tio_data.readers import BadItem, ParquetRow, iter_parquet_rows
+from tio_data.io.readers import BadItem, ParquetRow, iter_parquet_rows
 
 REPO = Path(__file__).resolve().parents[1]
 GW = "variants/guesswhat-hub/data/train-00000-of-00001.parquet"

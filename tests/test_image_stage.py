@@ -12,9 +12,9 @@ import pyarrow.parquet as pq
 import pytest
 
 import tio_data.pipeline.image_stage as image_stage
-from tio_data.files import dumps
+from tio_data.core.schema import ImageGroup
+from tio_data.io.files import dumps
 from tio_data.pipeline import run_build
-from tio_data.schema import ImageGroup
 
 REPO = Path(__file__).resolve().parents[1]
 IVG = REPO / "recipes" / "ivg.yaml"
@@ -190,7 +190,7 @@ def test_grouped_storage_holds_each_image_once_per_shard_and_the_same_samples(
 
 
 def test_grouped_order_sample_is_refused(tmp_path: Path) -> None:
-    from tio_data.recipe import RecipeError, load_recipe
+    from tio_data.config.recipe import RecipeError, load_recipe
 
     recipe = _recipe(tmp_path, "bad", "shard:\n  storage: grouped\n  order: sample\n")
     with pytest.raises(RecipeError, match="order: image"):
@@ -254,7 +254,7 @@ def test_reencode_resizes_images_and_boxes_but_not_tokens(
     tokens are those of the passthrough build (tokens are normalized)."""
     from PIL import Image
 
-    from tio_data.validate import validate_build
+    from tio_data.tools.validate import validate_build
 
     recipe = _recipe(
         tmp_path,

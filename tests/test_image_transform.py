@@ -22,9 +22,9 @@ import numpy as np
 import pytest
 from PIL import Image, ImageFile, ImageOps
 
-from tio_data import images, jpeg_codec
-from tio_data.demo.hostile import write_exif_rotated_jpeg, write_png
-from tio_data.images import (
+from tio_data.config.recipe import ImagesSpec
+from tio_data.core import images
+from tio_data.core.images import (
     RESIZE_FILTER,
     ImageError,
     ImageInfo,
@@ -37,7 +37,8 @@ from tio_data.images import (
     to_shard_jpeg,
     verify_image,
 )
-from tio_data.recipe import ImagesSpec
+from tio_data.demo.hostile import write_exif_rotated_jpeg, write_png
+from tio_data.io import jpeg_codec
 
 MAX_PIXELS = 100_000_000
 CODECS = sorted(c for c in jpeg_codec.CODECS if jpeg_codec.installed(c))

@@ -23,8 +23,8 @@ import numpy as np
 import pytest
 from PIL import Image, ImageFile, ImageOps, JpegImagePlugin, PngImagePlugin
 
-from tio_data import images
-from tio_data.images import (
+from tio_data.core import images
+from tio_data.core.images import (
     JPEG_QUALITY,
     ErrorCachingLRU,
     ImageError,

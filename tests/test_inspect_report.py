@@ -16,13 +16,16 @@ from PIL import Image
 from typer.testing import CliRunner
 
 from tio_data.cli import app
-from tio_data.inspect_plots import (
+from tio_data.core.schema import Sample
+from tio_data.core.token_lengths import HISTOGRAM_EDGES
+from tio_data.pipeline import run_build
+from tio_data.tools.inspect_plots import (
     PROXY_PATTERN,
     TIO_TOKEN_LIMITS,
     length_stats,
     read_distributions,
 )
-from tio_data.inspect_report import (
+from tio_data.tools.inspect_report import (
     BOX_COLOUR,
     BOX_OUTLINE,
     SHEET_LABEL,
@@ -39,9 +42,6 @@ from tio_data.inspect_report import (
     write_contact_sheet,
     write_report,
 )
-from tio_data.pipeline import run_build
-from tio_data.schema import Sample
-from tio_data.tokens import HISTOGRAM_EDGES
 
 REPO = Path(__file__).resolve().parent.parent
 XSS = '</pre><script>console.error("xss")</script><img src=x onerror="console.error(1)"> & "q"'

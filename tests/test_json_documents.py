@@ -16,8 +16,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from tio_data.errors import InputDriftError
-from tio_data.json_documents import MAX_DEPTH, BadJsonItem, JsonItem, iter_json_items
-from tio_data.readers import BadItem
+from tio_data.io.json_documents import MAX_DEPTH, BadJsonItem, JsonItem, iter_json_items
+from tio_data.io.readers import BadItem
 
 
 def summary(items: list) -> list[tuple]:

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tio_data.schema import GroundingGame, safe_key_part
+from tio_data.core.schema import GroundingGame, safe_key_part
 
 SETTINGS = settings(derandomize=True, deadline=None, max_examples=300)
 KEY_RE = re.compile(r"^[A-Za-z0-9_-]+$")

@@ -21,14 +21,14 @@ from PIL import Image
 
 from tio_data.adapters import get_adapter
 from tio_data.adapters.base import Adapter, ReadContext, SourceNotFoundError
+from tio_data.config.recipe import SourceSpec
+from tio_data.core.schema import Conversation, ImageRef, Provenance, Reject, Utterance
 from tio_data.demo.cc_sbu_align import write_cc_sbu_align
 from tio_data.demo.llava import LLAVA_RECORDS, write_llava
 from tio_data.demo.writers import _Run
 from tio_data.errors import TioDataError
 from tio_data.prompts import Draw, RenderOptions, get_task
 from tio_data.prompts.llava import SubsetMismatchError
-from tio_data.recipe import SourceSpec
-from tio_data.schema import Conversation, ImageRef, Provenance, Reject, Utterance
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "real-samples"
 OPTIONS = RenderOptions()
@@ -439,7 +439,7 @@ def test_build_with_llava_and_cc_sbu_align(
     demo: tuple[Path, list[dict[str, Any]]], tmp_path: Path
 ) -> None:
     from tio_data.pipeline import run_build
-    from tio_data.validate import validate_build
+    from tio_data.tools.validate import validate_build
 
     root, expected = demo
     recipe = tmp_path / "recipe.yaml"
@@ -489,8 +489,8 @@ def test_build_refuses_a_task_for_another_file(
 def test_a_llava_task_given_another_file_is_refused_before_any_work(tmp_path: Path) -> None:
     """The recipe names adapters, not files: the build checks each task against its
     source's options before reading (an error, exit 2), instead of stopping mid-scan."""
+    from tio_data.config.recipe import RecipeError
     from tio_data.pipeline import run_build
-    from tio_data.recipe import RecipeError
 
     src = tmp_path / "src"
     (src / "llava").mkdir(parents=True)

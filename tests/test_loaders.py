@@ -16,7 +16,6 @@ from typing import Any
 import pytest
 from PIL import Image
 
-from tio_data.dataset_card import write_hub_files
 from tio_data.loaders import (
     TIO_INPUT_SIZE,
     LoaderError,
@@ -28,6 +27,7 @@ from tio_data.loaders import (
     wds_pipeline,
     wids_dataset,
 )
+from tio_data.outputs.dataset_card import write_hub_files
 from tio_data.pipeline import run_build
 
 REPO = Path(__file__).resolve().parents[1]

@@ -28,8 +28,8 @@ from jupyter_client.manager import KernelManager
 from nbclient import NotebookClient
 from nbclient.exceptions import CellExecutionError, CellTimeoutError
 
+from tio_data.config.recipe import Recipe, RecipeExtension
 from tio_data.pipeline import run_build
-from tio_data.recipe import Recipe, RecipeExtension
 
 REPO = Path(__file__).resolve().parents[1]
 NOTEBOOKS = REPO / "notebooks"
@@ -233,7 +233,7 @@ def test_inspect_notebook_shows_the_manifests_token_counts(
     """With a tokenizer in the recipe, the build's manifest has a ``tokens`` block and the
     notebook shows those counts, not the proxy."""
     if not all("tokens" in m.model_fields for m in (Recipe, RecipeExtension)):
-        pytest.skip("the recipe has no tokens section yet (tio_data.tokens.TokensSpec)")
+        pytest.skip("the recipe has no tokens section yet (tio_data.core.token_lengths.TokensSpec)")
     if not (TOKENIZER / "vocab.json").is_file():
         pytest.skip(f"TiO's tokenizer fixture not found at {TOKENIZER} (shared fixtures absent)")
     build = build_full(

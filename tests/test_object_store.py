@@ -24,10 +24,10 @@ from click.testing import Result
 from s3_server import moto_backend, serve_s3
 from typer.testing import CliRunner
 
-from tio_data import object_store
 from tio_data.cli import app
-from tio_data.files import dumps
-from tio_data.object_store import (
+from tio_data.io.files import dumps
+from tio_data.pipeline import BuildError, object_store, run_build
+from tio_data.pipeline.object_store import (
     LOCK,
     MANIFEST,
     PUBLISHING,
@@ -38,7 +38,6 @@ from tio_data.object_store import (
     parse_destination,
     publish,
 )
-from tio_data.pipeline import BuildError, run_build
 
 REPO = Path(__file__).resolve().parents[1]
 runner = CliRunner()
@@ -191,7 +190,7 @@ def test_the_objects_are_a_local_build_and_the_manifest_is_written_last(
 
 _SLOW_UPLOADS = """
 import sys, time
-from tio_data import object_store
+from tio_data.pipeline import object_store
 
 object_store.UPLOAD_THREADS = 1
 real_put = object_store.Store.put_file

@@ -19,7 +19,7 @@ import pytest
 from cli_runs import cli_build
 from s3_server import moto_backend, serve_s3
 
-from tio_data import object_store
+from tio_data.pipeline import object_store
 
 REPO = Path(__file__).resolve().parents[1]
 TIMEOUT = 120

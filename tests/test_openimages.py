@@ -25,7 +25,9 @@ from tio_data.adapters.openimages import (
     bucket_of,
     read_class_list,
 )
-from tio_data.boxes import orient_box
+from tio_data.config.recipe import SourceSpec
+from tio_data.core.boxes import orient_box
+from tio_data.core.schema import Detection, ImageRef, ObjectAnn, Provenance, Reject
 from tio_data.demo.openimages import (
     EXTRA_CLASSES,
     LABELS,
@@ -37,9 +39,7 @@ from tio_data.demo.tree import _write_invig
 from tio_data.demo.writers import _Run
 from tio_data.pipeline import run_build
 from tio_data.prompts import Draw, RenderError, RenderOptions, get_task
-from tio_data.recipe import SourceSpec
-from tio_data.schema import Detection, ImageRef, ObjectAnn, Provenance, Reject
-from tio_data.validate import validate_build
+from tio_data.tools.validate import validate_build
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "real-samples" / "openimages"
 REAL_CSV = REAL / "test-annotations-bbox.csv"

@@ -23,11 +23,11 @@ from typing import Any
 import pytest
 from cli_runs import FULL_SOURCES, MAX_RSS_MIB, cli_build
 
+from tio_data.core.schema import Detection, ImageRef, ObjectAnn, Provenance
+from tio_data.io.readers import BadItem, LineBlock, iter_line_blocks
 from tio_data.prompts import Draw, RenderError, get_task
 from tio_data.prompts.base import TaskRenderer
 from tio_data.prompts.detection import MAX_EXPANDED_INTS
-from tio_data.readers import BadItem, LineBlock, iter_line_blocks
-from tio_data.schema import Detection, ImageRef, ObjectAnn, Provenance
 
 REPO = Path(__file__).resolve().parents[1]
 FULL = REPO / "recipes" / "full.yaml"

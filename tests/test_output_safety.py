@@ -28,7 +28,7 @@ from tio_data.pipeline import BuildError, run_build
 from tio_data.pipeline import outdir as outdir_module
 from tio_data.pipeline import write as write_stage
 from tio_data.pipeline.outdir import OutputLock, output_error
-from tio_data.validate import validate_build
+from tio_data.tools.validate import validate_build
 
 REPO = Path(__file__).resolve().parents[1]
 IVG = REPO / "recipes" / "ivg.yaml"

@@ -12,7 +12,7 @@ import pytest
 from typer.testing import CliRunner
 
 from tio_data.cli import app
-from tio_data.recipe import (
+from tio_data.config.recipe import (
     BUNDLED_RECIPES,
     RecipeError,
     bundled_recipe_names,

@@ -16,7 +16,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tio_data.boxes import bins_to_tokens
+from tio_data.core.boxes import bins_to_tokens
 from tio_data.errors import UnknownNameError
 from tio_data.prompts import (
     PAPER_STOP_INSTRUCTION,

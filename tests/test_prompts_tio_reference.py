@@ -58,9 +58,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tio_data.boxes import openimages_to_pixel
-from tio_data.prompts import TASKS, DialogTask, Draw, RenderError, RenderOptions
-from tio_data.schema import (
+from tio_data.core.boxes import openimages_to_pixel
+from tio_data.core.schema import (
     Caption,
     Conversation,
     Detection,
@@ -72,6 +71,7 @@ from tio_data.schema import (
     Utterance,
     VisualDialog,
 )
+from tio_data.prompts import TASKS, DialogTask, Draw, RenderError, RenderOptions
 
 # =========================================================================== TiO transcription
 #

@@ -19,8 +19,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from tio_data import readers
-from tio_data.readers import (
+from tio_data.io import readers
+from tio_data.io.readers import (
     BadItem,
     JsonLine,
     ParquetRow,
@@ -29,7 +29,7 @@ from tio_data.readers import (
     iter_parquet_rows,
     parquet_columns,
 )
-from tio_data.safe_io import NotRegularFileError
+from tio_data.io.safe_io import NotRegularFileError
 
 MB = 1 << 20
 

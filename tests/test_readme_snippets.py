@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pytest
 
-from tio_data.dataset_card import write_hub_files
+from tio_data.outputs.dataset_card import write_hub_files
 from tio_data.pipeline import run_build
 
 REPO = Path(__file__).resolve().parents[1]

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-import tio_data.recipe as recipe_module
-from tio_data.recipe import P_MAX, RecipeError, load_exclude_list, load_recipe
+import tio_data.config.recipe as recipe_module
+from tio_data.config.recipe import P_MAX, RecipeError, load_exclude_list, load_recipe
 
 REPO = Path(__file__).resolve().parents[1]
 IVG = REPO / "recipes" / "ivg.yaml"
@@ -231,7 +231,7 @@ def test_billion_laughs_is_refused_quickly(tmp_path: Path) -> None:
     path.write_text(BILLION_LAUGHS)
     code = (
         "import sys, time\n"
-        "from tio_data.recipe import RecipeError, load_recipe\n"
+        "from tio_data.config.recipe import RecipeError, load_recipe\n"
         "t = time.perf_counter()\n"
         "try:\n"
         "    load_recipe(sys.argv[1])\n"

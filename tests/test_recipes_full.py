@@ -14,10 +14,10 @@ import pytest
 from typer.testing import CliRunner
 
 from tio_data.cli import app
+from tio_data.config.recipe import Recipe, load_recipe
+from tio_data.outputs.plan_report import PlanReport
 from tio_data.pipeline import EmptyTrainingSplitError, run_build
-from tio_data.plan_report import PlanReport
 from tio_data.prompts import TASKS
-from tio_data.recipe import Recipe, load_recipe
 
 REPO = Path(__file__).resolve().parents[1]
 RECIPES = REPO / "recipes"
@@ -383,7 +383,7 @@ def _build_and_check(recipe_path: Path, sources: Path, tmp_path: Path) -> dict:
     webdataset and `datasets` read every sample."""
     import webdataset as wds
 
-    from tio_data.validate import validate_build
+    from tio_data.tools.validate import validate_build
 
     assert_plan_is_the_build(recipe_path, sources, tmp_path)
     out = tmp_path / "built"
@@ -395,7 +395,7 @@ def _build_and_check(recipe_path: Path, sources: Path, tmp_path: Path) -> dict:
     # `datasets` with the features declared from the Sample model (no inference from a
     # shard's first samples, which fails when a field is null there and set later)
     datasets = pytest.importorskip("datasets")
-    from tio_data.hf_features import sample_features
+    from tio_data.outputs.hf_features import sample_features
 
     files = {
         split: [str(out / e["name"]) for e in m["shards"] if e["split"] == split]

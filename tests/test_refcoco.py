@@ -28,14 +28,14 @@ from tio_data.adapters.refcoco import (
     RefsUnreadableError,
     load_refs,
 )
+from tio_data.config.recipe import SourceSpec
+from tio_data.core.schema import ImageRef, Provenance, ReferringExpression, Reject
 from tio_data.demo.refcoco import REFCOCO_HUB_SCHEMA, write_refcoco
 from tio_data.demo.writers import _Run
 from tio_data.errors import TioDataError
 from tio_data.pipeline import run_build
 from tio_data.prompts import Draw, RenderError, RenderOptions, get_task, tasks_for
-from tio_data.recipe import SourceSpec
-from tio_data.schema import ImageRef, Provenance, ReferringExpression, Reject
-from tio_data.validate import validate_build
+from tio_data.tools.validate import validate_build
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "real-samples" / "refcoco"
 REFCOCO = "refcoco/refcoco"

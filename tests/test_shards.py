@@ -12,7 +12,7 @@ from pathlib import Path
 from hypothesis import given
 from hypothesis import strategies as st
 
-from tio_data.shards import TAR_MTIME, ShardWriter, _header, _tarfile_header
+from tio_data.io.shard_writer import TAR_MTIME, ShardWriter, _header, _tarfile_header
 
 KEY_CHARS = string.ascii_letters + string.digits + "_-"
 

@@ -533,8 +533,8 @@ def test_wids_index_pointing_outside_is_refused_by_the_loader(copy: Path) -> Non
 
 
 def test_loaders_and_fiftyone_refuse_a_shard_name_leaving_the_folder(copy: Path) -> None:
-    from tio_data.fiftyone_export import _read_manifest
-    from tio_data.grouped import split_shards
+    from tio_data.outputs.shard_reader import split_shards
+    from tio_data.tools.fiftyone_dataset import _read_manifest
 
     _dotdot_name(copy)
     with pytest.raises(TioDataError, match="is not a plain file name"):
@@ -545,7 +545,7 @@ def test_loaders_and_fiftyone_refuse_a_shard_name_leaving_the_folder(copy: Path)
 
 def test_fiftyone_refuses_a_shard_edited_by_hand(copy: Path, tmp_path: Path) -> None:
     """The shard's bytes are checked against the manifest before webdataset reads it."""
-    from tio_data.fiftyone_export import FiftyOneExportError, _read_manifest, read_build
+    from tio_data.tools.fiftyone_dataset import FiftyOneExportError, _read_manifest, read_build
 
     data = bytearray((copy / TRAIN).read_bytes())
     data[1000] ^= 1

@@ -1,4 +1,4 @@
-"""What text is admitted into a prompt (tio_data.text): the rules of clean_text, one test
+"""What text is admitted into a prompt (tio_data.core.text): the rules of clean_text, one test
 each, and safe_detail's guarantee that a reject can always be written as JSON."""
 
 from __future__ import annotations
@@ -13,14 +13,14 @@ from hypothesis import strategies as st
 from pydantic import BaseModel
 from pydantic_core import PydanticSerializationError
 
-from tio_data.prompts import make_text_pair
-from tio_data.text import (
+from tio_data.core.text import (
     CONTROL_COUNTER,
     LINE_BREAK_COUNTER,
     TextError,
     clean_text,
     safe_detail,
 )
+from tio_data.prompts import make_text_pair
 
 SETTINGS = settings(derandomize=True, deadline=None, max_examples=200)
 

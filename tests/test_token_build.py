@@ -10,7 +10,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from tio_data.pipeline import run_build
-from tio_data.validate import validate_build
+from tio_data.tools.validate import validate_build
 
 REPO = Path(__file__).resolve().parents[1]
 TOKENIZER = REPO.parent / "shared" / "fixtures" / "tio-tokenizer"
@@ -35,7 +35,7 @@ def _rows(out: Path):
 
 
 def test_keep_counts_every_sample(demo_sources: Path, tmp_path: Path) -> None:
-    from tio_data.tokens import TokenCounter
+    from tio_data.core.token_lengths import TokenCounter
 
     recipe = _recipe(tmp_path, "keep", f"  tokenizer: {TOKENIZER}\n")
     out = tmp_path / "keep"
@@ -57,7 +57,7 @@ def test_reject_and_truncate_with_low_limits(demo_sources: Path, tmp_path: Path)
     """Limits far below the demo's lengths: reject makes text_too_long write rejects at the
     records' positions (a shortfall, counted); truncate stores texts that tokenize to the
     limits, and two workers write the same bytes as one."""
-    from tio_data.tokens import TokenCounter
+    from tio_data.core.token_lengths import TokenCounter
 
     limits = f"  tokenizer: {TOKENIZER}\n  max_source: 40\n  max_target: 8\n"
     rej = _recipe(tmp_path, "reject", limits + "  over_limit: reject\n")

@@ -16,8 +16,7 @@ from typing import Any
 import pytest
 from pydantic import ValidationError
 
-from tio_data.files import dumps
-from tio_data.tokens import (
+from tio_data.core.token_lengths import (
     HISTOGRAM_EDGES,
     TIO_MAX_SOURCE,
     TIO_MAX_TARGET,
@@ -31,6 +30,7 @@ from tio_data.tokens import (
     load_tio_tokenizer,
     resolve_tokenizer,
 )
+from tio_data.io.files import dumps
 
 FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures"
 TOKENIZER = FIXTURES / "tio-tokenizer"

@@ -14,10 +14,10 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 
-from tio_data import validate
+from tio_data.io.shard_writer import ShardWriter
 from tio_data.pipeline import run_build
-from tio_data.shards import ShardWriter
-from tio_data.validate import validate_build
+from tio_data.tools import validate
+from tio_data.tools.validate import validate_build
 
 REPO = Path(__file__).resolve().parents[1]
 IVG = REPO / "recipes" / "ivg.yaml"

@@ -22,6 +22,8 @@ from PIL import Image
 
 from tio_data.adapters import get_adapter
 from tio_data.adapters.base import Adapter, ReadContext, SourceNotFoundError
+from tio_data.config.recipe import LimitsSpec, SourceSpec
+from tio_data.core.schema import DialogRound, ImageRef, Provenance, Reject, VisualDialog
 from tio_data.demo.visdial import (
     TRUNCATED_DIR,
     VISDIAL_DIALOGS,
@@ -32,9 +34,7 @@ from tio_data.demo.writers import _Run
 from tio_data.errors import InputDriftError, TioDataError
 from tio_data.pipeline import run_build
 from tio_data.prompts import Draw, RenderError, RenderOptions, get_task, tasks_for
-from tio_data.recipe import LimitsSpec, SourceSpec
-from tio_data.schema import DialogRound, ImageRef, Provenance, Reject, VisualDialog
-from tio_data.validate import validate_build
+from tio_data.tools.validate import validate_build
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "real-samples" / "visdial"
 OPTS = RenderOptions()

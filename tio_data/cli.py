@@ -21,7 +21,7 @@ from tio_data import __version__
 from tio_data.errors import TioDataError
 
 if TYPE_CHECKING:
-    from tio_data.plan_report import PlanReport
+    from tio_data.outputs.plan_report import PlanReport
 
 app = typer.Typer(
     help="Build TiO's interactive-visual-grounding corpus as validated WebDataset shards.\n\n"
@@ -65,7 +65,7 @@ def _run(fn: Callable[[], T]) -> T:
 
 def _recipe_path(value: Path) -> Path:
     """A recipe file, or a bundled recipe's name (tio_data/recipes/), from any directory."""
-    from tio_data.recipe import RecipeError, resolve_recipe_path
+    from tio_data.config.recipe import RecipeError, resolve_recipe_path
 
     try:
         return resolve_recipe_path(value)
@@ -194,8 +194,8 @@ def build(
 
     Example: tio-data build --recipe recipes/ivg.yaml --sources demo/sources --out s3://bucket/ivg
     """
-    from tio_data.object_store import local_out
     from tio_data.pipeline import run_build
+    from tio_data.pipeline.object_store import local_out
 
     start = time.monotonic()
     folder = _run(lambda: local_out(out))
@@ -250,8 +250,8 @@ def _build_to_url(
     storage_options: str | None,
     **options: Any,
 ) -> None:
-    """``build`` into an object store (:mod:`tio_data.object_store`), with its report."""
-    from tio_data.object_store import build_to_url, parse_storage_options
+    """``build`` into an object store (:mod:`tio_data.pipeline.object_store`), with its report."""
+    from tio_data.pipeline.object_store import build_to_url, parse_storage_options
 
     result = _run(
         lambda: build_to_url(
@@ -367,7 +367,7 @@ def validate(
 
     Example: tio-data validate demo/out
     """
-    from tio_data.validate import validate_build
+    from tio_data.tools.validate import validate_build
 
     report = validate_build(out)
     if report.ok:
@@ -434,7 +434,7 @@ def summary(out: Annotated[Path, typer.Argument(help="A build output folder.")])
 
     Example: tio-data summary demo/out
     """
-    from tio_data.build_folder import load_build_manifest
+    from tio_data.outputs.build_folder import load_build_manifest
 
     print_summary(_run(lambda: load_build_manifest(out, export=False)), mixing=True)
 
@@ -472,10 +472,10 @@ def demo(
 
     Example: tio-data demo --directory demo --scale 3 --recipe full
     """
+    from tio_data.config.recipe import load_recipe
     from tio_data.demo import write_demo_sources
     from tio_data.pipeline import run_build
-    from tio_data.recipe import load_recipe
-    from tio_data.validate import validate_build
+    from tio_data.tools.validate import validate_build
 
     sources, out = directory / "sources", directory / "out"
     if out.exists():
@@ -520,7 +520,7 @@ def schema_export(
 
     Example: tio-data schema export --out schemas
     """
-    from tio_data.schema_export import export_schemas, stale_schemas
+    from tio_data.tools.json_schemas import export_schemas, stale_schemas
 
     if check:
         stale = stale_schemas(out)
@@ -749,7 +749,7 @@ def fiftyone_command(
 
     Example: tio-data fiftyone demo/out --name ivg-demo --overwrite
     """
-    from tio_data.fiftyone_export import load_into_fiftyone
+    from tio_data.tools.fiftyone_dataset import load_into_fiftyone
 
     s = _run(
         lambda: load_into_fiftyone(
@@ -798,7 +798,7 @@ def inspect_build(
 
     Example: tio-data inspect demo/out --sheet demo/grounding.png --task invig_grounding
     """
-    from tio_data.inspect_report import write_contact_sheet, write_report
+    from tio_data.tools.inspect_report import write_contact_sheet, write_report
 
     if sheet is None and (task is not None or split is not None):
         print_error("--task and --split are for --sheet")
@@ -843,7 +843,7 @@ def export_command(
 
     Example: tio-data export demo/out --box-format qwen-vl --out demo/out-qwen-vl
     """
-    from tio_data.export import export_build
+    from tio_data.tools.box_language import export_build
 
     m = _run(lambda: export_build(out, box_format, dest, overwrite=overwrite, progress=progress))
     b = m["boxes"]

@@ -9,7 +9,7 @@ becomes that record's reject, with a reason code per kind of failure.
 
 Every path a record names goes through :meth:`Adapter.image_file`, which keeps reads under
 the sources root (or the recipe's image folder); every text field through
-:func:`tio_data.text.clean_text`; every image id through :mod:`tio_data.image_ids`.
+:func:`tio_data.core.text.clean_text`; every image id through :mod:`tio_data.core.image_ids`.
 """
 
 from __future__ import annotations
@@ -25,22 +25,11 @@ from functools import cached_property, partial
 from pathlib import Path
 from typing import Any, ClassVar
 
-from tio_data.boxes import BoxError, check_box_renders, orient_box, validate_pixel_box
-from tio_data.errors import TioDataError
-from tio_data.image_ids import ImageIdError
-from tio_data.images import ImageError, ImageInfo, ImageProber, embedded_path, read_image
-from tio_data.readers import (
-    BadItem,
-    JsonLine,
-    ParquetRow,
-    Retraction,
-    iter_json_lines,
-    iter_parquet_rows,
-    json_lines_size_hint,
-)
-from tio_data.recipe import LimitsSpec, SourceSpec
-from tio_data.safe_io import UnsafePathError, confine
-from tio_data.schema import (
+from tio_data.config.recipe import LimitsSpec, SourceSpec
+from tio_data.core.boxes import BoxError, check_box_renders, orient_box, validate_pixel_box
+from tio_data.core.image_ids import ImageIdError
+from tio_data.core.images import ImageError, ImageInfo, ImageProber, embedded_path, read_image
+from tio_data.core.schema import (
     GroundingGame,
     ImageRef,
     ObjectAnn,
@@ -50,7 +39,18 @@ from tio_data.schema import (
     Reject,
     Utterance,
 )
-from tio_data.text import TextError, clean_text
+from tio_data.core.text import TextError, clean_text
+from tio_data.errors import TioDataError
+from tio_data.io.readers import (
+    BadItem,
+    JsonLine,
+    ParquetRow,
+    Retraction,
+    iter_json_lines,
+    iter_parquet_rows,
+    json_lines_size_hint,
+)
+from tio_data.io.safe_io import UnsafePathError, confine
 
 
 class SourceNotFoundError(TioDataError, FileNotFoundError):
@@ -442,7 +442,7 @@ class Adapter(ABC):
     ) -> Reject:
         """A reader's bad item as a reject; with ``peek`` (and ``ctx``) the reject says
         which image the item was on when its value could be parsed (an item refused for a
-        number or a text: :class:`tio_data.json_documents.BadJsonItem`), so that a bad
+        number or a text: :class:`tio_data.io.json_documents.BadJsonItem`), so that a bad
         evaluation item still excludes its image."""
         if peek is None or ctx is None:
             return self.reject(f, bad.reason, bad.detail, line=bad.line, row=bad.row)

@@ -5,7 +5,7 @@ Layout read (see ``../shared/spec/sources.md``)::
     {path}/filter_cap.json     {"annotations": [{"image_id": "2", "caption": "..."}, ...]}
     {path}/image/{image_id}.jpg
 
-The annotations are streamed (:func:`tio_data.json_documents.iter_json_items`, prefix
+The annotations are streamed (:func:`tio_data.io.json_documents.iter_json_items`, prefix
 ``annotations.item``), never loaded whole. The image folder is the source folder unless the
 recipe's ``images`` says otherwise; images are ``image/{image_id}.jpg`` under it, the id as
 written in the file. Every record is in split ``train`` (the source has no evaluation split).
@@ -21,7 +21,7 @@ written in the file. Every record is in split ``train`` (the source has no evalu
   its own with the id ``{image_id}-{k}`` (:class:`~tio_data.adapters.llava.OccurrenceIds`), an
   entry identical to an earlier one is ``duplicate_record`` (it would add weight, not a
   sample).
-* The caption goes through :func:`tio_data.text.clean_text`; an empty one is
+* The caption goes through :func:`tio_data.core.text.clean_text`; an empty one is
   ``caption_empty``.
 
 Reject reasons of this adapter: ``caption_empty``, ``duplicate_record``, ``record_invalid`` (an
@@ -51,10 +51,10 @@ from tio_data.adapters.base import (
     verified_image,
 )
 from tio_data.adapters.llava import TRAIN, document_starts_with
-from tio_data.image_ids import global_image_id
-from tio_data.json_documents import JsonItem, iter_json_items
-from tio_data.schema import Caption, Provenance, Reject
-from tio_data.text import clean_text
+from tio_data.core.image_ids import global_image_id
+from tio_data.core.schema import Caption, Provenance, Reject
+from tio_data.core.text import clean_text
+from tio_data.io.json_documents import JsonItem, iter_json_items
 
 ANNOTATIONS = "filter_cap.json"
 IMAGE_DIR = "image"

@@ -1,5 +1,5 @@
 """COCO instances adapter: COCO's official annotation files, one
-:class:`~tio_data.schema.Detection` per image (every annotated box with its category), for
+:class:`~tio_data.core.schema.Detection` per image (every annotated box with its category), for
 the existence question (``coco_existence``).
 
 Layout read (the recipe's ``path``; images under ``images``, default ``coco``)::
@@ -25,7 +25,7 @@ instances_val2017.json]``) only when that exclusion is what you want. One year a
 train2017 holds train2014 and most of val2014, so two years would give each photo twice.
 
 How a file is read: one scan task per file, one streaming pass over the document
-(:func:`~tio_data.json_documents.iter_json_items` on ``images.item``, ``annotations.item``
+(:func:`~tio_data.io.json_documents.iter_json_items` on ``images.item``, ``annotations.item``
 and ``categories.item`` at once; never ``json.load``: train2014's file is about 330 MB,
 mostly segmentations). Annotations are not grouped by image in the file, so the pass keeps
 what the records need compactly, in typed arrays (:class:`_Annotations`: per annotation its
@@ -90,13 +90,13 @@ from tio_data.adapters.base import (
     pixel_size,
     verified_image,
 )
-from tio_data.boxes import BoxError, check_box_renders, coco_xywh_to_xyxy
+from tio_data.core.boxes import BoxError, check_box_renders, coco_xywh_to_xyxy
+from tio_data.core.image_ids import global_image_id, id_in_file_name, lenient_global_id
+from tio_data.core.schema import Detection, ObjectAnn, Provenance, Reject
+from tio_data.core.text import TextError, clean_text
 from tio_data.errors import TioDataError
-from tio_data.image_ids import global_image_id, id_in_file_name, lenient_global_id
-from tio_data.json_documents import BadJsonItem, JsonItem, iter_json_items
-from tio_data.readers import BadItem
-from tio_data.schema import Detection, ObjectAnn, Provenance, Reject
-from tio_data.text import TextError, clean_text
+from tio_data.io.json_documents import BadJsonItem, JsonItem, iter_json_items
+from tio_data.io.readers import BadItem
 
 FILE_RE = re.compile(r"^instances_(train|val)(2014|2017)\.json$")
 SPLITS = {"train": "train", "val": "validation"}

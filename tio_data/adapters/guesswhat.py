@@ -38,10 +38,10 @@ from tio_data.adapters.base import (
     normalize_pairs,
     pixel_size,
 )
-from tio_data.boxes import coco_xywh_to_xyxy, pixel_xyxy
-from tio_data.image_ids import global_image_id, id_in_file_name, lenient_global_id
-from tio_data.readers import Retraction
-from tio_data.schema import GroundingGame, Provenance, Reject
+from tio_data.core.boxes import coco_xywh_to_xyxy, pixel_xyxy
+from tio_data.core.image_ids import global_image_id, id_in_file_name, lenient_global_id
+from tio_data.core.schema import GroundingGame, Provenance, Reject
+from tio_data.io.readers import Retraction
 
 _JSONL_RE = re.compile(r"^guesswhat\.(train|valid|test)\.jsonl(\.gz)?$")
 _PARQUET_RE = re.compile(r"^(train|validation|valid|test)[-_.]")

@@ -12,7 +12,7 @@ raw jsonl release.
 The hub schema is detected from the parquet columns. Dialogs are (robot, human) pairs
 whose first pair is ``["", request]``; that empty slot is checked (spec §4), never
 assumed. Whether a box is pixel or normalized xyxy is not documented for every schema,
-so each box is classified by :func:`tio_data.boxes.classify_box_convention` (a box that
+so each box is classified by :func:`tio_data.core.boxes.classify_box_convention` (a box that
 fits neither is ``box_convention_ambiguous``) and the count of
 each convention is reported (``bbox_convention/*``). Embedded images are extracted once
 into the build's work dir, content-addressed.
@@ -47,12 +47,12 @@ from tio_data.adapters.base import (
     normalize_pairs,
     pixel_size,
 )
-from tio_data.boxes import BoxError, pixel_xyxy, unlabelled_box_to_pixel
-from tio_data.image_ids import global_image_id
-from tio_data.images import ImageInfo, store_embedded
-from tio_data.readers import ParquetRow, Retraction, parquet_columns
-from tio_data.safe_io import NotRegularFileError
-from tio_data.schema import GroundingGame, Provenance, Reject
+from tio_data.core.boxes import BoxError, pixel_xyxy, unlabelled_box_to_pixel
+from tio_data.core.image_ids import global_image_id
+from tio_data.core.images import ImageInfo, store_embedded
+from tio_data.core.schema import GroundingGame, Provenance, Reject
+from tio_data.io.readers import ParquetRow, Retraction, parquet_columns
+from tio_data.io.safe_io import NotRegularFileError
 
 _SPLIT_RE = re.compile(r"(train|validation|valid|val|test)")
 _HEX16_STEM = re.compile(r"^[0-9a-fA-F]{16}$")

@@ -4,9 +4,9 @@ Layout read (see ``../shared/spec/sources.md``): one of ``llava_instruct_150k.js
 ``conversation_58k.json``, ``complex_reasoning_77k.json``, ``detail_23k.json`` in the source
 folder, chosen by the option ``file`` (the stem; required), so a recipe has one source per
 file. Each is one indented JSON list of ``{id, image, conversations: [{from, value}]}``,
-streamed item by item (:func:`tio_data.json_documents.iter_json_items`), never loaded whole.
+streamed item by item (:func:`tio_data.io.json_documents.iter_json_items`), never loaded whole.
 Every record is in split ``train`` (LLaVA has no evaluation split) and carries the stem as
-:attr:`~tio_data.schema.Conversation.subset`: the tasks of :mod:`tio_data.prompts.llava`
+:attr:`~tio_data.core.schema.Conversation.subset`: the tasks of :mod:`tio_data.prompts.llava`
 render only the subset they are named after.
 
 * ``id`` is the 12-digit COCO id as a string: the global image id is ``coco.{int(id)}`` (COCO
@@ -22,7 +22,7 @@ render only the subset they are named after.
   ``gpt``; ``gpt`` becomes the speaker ``agent``. The ``<image>`` marker is removed wherever
   it stands, with the line break next to it (before the text in some records, after it in
   others: detected per text, counted as ``llava/image_marker_{before,after,elsewhere}``).
-  Texts then go through :func:`tio_data.text.clean_text`: the blank lines of long answers
+  Texts then go through :func:`tio_data.core.text.clean_text`: the blank lines of long answers
   become spaces (``text_normalized/line_break``). TiO's older code kept them (it only
   removed ``"<image>\\n"``); here they cannot stay: an assistant turn is also context of a
   later turn (``#context:`` must stay one line) and ``tio-data validate`` refuses a target
@@ -67,13 +67,13 @@ from tio_data.adapters.base import (
     document_parts,
     verified_image,
 )
+from tio_data.config.recipe import SourceSpec
+from tio_data.core.image_ids import global_image_id
+from tio_data.core.schema import Conversation, Provenance, Reject, Utterance
+from tio_data.core.text import clean_text
 from tio_data.errors import TioDataError
-from tio_data.image_ids import global_image_id
-from tio_data.json_documents import JsonItem, iter_json_items
-from tio_data.recipe import SourceSpec
-from tio_data.safe_io import NotRegularFileError, open_regular
-from tio_data.schema import Conversation, Provenance, Reject, Utterance
-from tio_data.text import clean_text
+from tio_data.io.json_documents import JsonItem, iter_json_items
+from tio_data.io.safe_io import NotRegularFileError, open_regular
 
 LLAVA_FILES = ("llava_instruct_150k", "conversation_58k", "complex_reasoning_77k", "detail_23k")
 TRAIN = "train"  # the only split of LLaVA and of cc_sbu_align

@@ -1,5 +1,5 @@
 """OpenImages boxes adapter: the V4-V7 box CSVs and a boxable class list, one
-:class:`~tio_data.schema.Detection` per image.
+:class:`~tio_data.core.schema.Detection` per image.
 
 Layout read (the recipe's ``path``; images under ``images``, default ``openimages``)::
 
@@ -23,7 +23,7 @@ Why the reading is shaped this way:
   into ``ceil(bytes / bucket_mib MiB)`` scan tasks by the first 8 hex digits of the
   ImageID (``int(id[:8], 16) % n``: stable across runs and library versions, uniform
   because the ids are hashes). A task reads the file in blocks of whole lines
-  (:func:`~tio_data.readers.iter_line_blocks`: a line over ``limits.max_record_bytes`` or
+  (:func:`~tio_data.io.readers.iter_line_blocks`: a line over ``limits.max_record_bytes`` or
   holding a NUL byte is refused without being held), parses each block with polars (only
   the needed columns), keeps the rows of its bucket and sorts them by (ImageID, line): its
   memory is bounded by one bucket and one block, never by the file or one line, and the
@@ -58,7 +58,7 @@ record, a dropped box (counted), a rejected row, a row of a rejected image):
   fields read is one ``record_too_large`` at its first line. Details never quote the
   file's bytes (a label only when it has a label's form, ``/m/0199g``).
 * Blank lines are not rows (``csv/blank_lines``). A UTF-8 BOM on the box CSV or the class
-  list is dropped (:func:`~tio_data.readers.strip_utf8_bom`).
+  list is dropped (:func:`~tio_data.io.readers.strip_utf8_bom`).
 
 So a box CSV's ``read`` count (records + rejects) is its images plus its rejected rows.
 
@@ -97,7 +97,8 @@ from tio_data.adapters.base import (
     SourceNotFoundError,
     verified_image,
 )
-from tio_data.boxes import (
+from tio_data.config.recipe import SourceSpec
+from tio_data.core.boxes import (
     BoxError,
     check_box_renders,
     clamp_normalized,
@@ -105,14 +106,13 @@ from tio_data.boxes import (
     orient_box,
     validate_pixel_box,
 )
+from tio_data.core.image_ids import ImageIdError, global_image_id
+from tio_data.core.schema import Detection, ObjectAnn, Provenance, Reject
+from tio_data.core.text import TextError, clean_text, safe_detail
 from tio_data.errors import TioDataError
-from tio_data.image_ids import ImageIdError, global_image_id
-from tio_data.json_documents import iter_json_items
-from tio_data.readers import BadItem, LineBlock, iter_line_blocks, strip_utf8_bom
-from tio_data.recipe import SourceSpec
-from tio_data.safe_io import open_regular, read_regular, regular_file_problem
-from tio_data.schema import Detection, ObjectAnn, Provenance, Reject
-from tio_data.text import TextError, clean_text, safe_detail
+from tio_data.io.json_documents import iter_json_items
+from tio_data.io.readers import BadItem, LineBlock, iter_line_blocks, strip_utf8_bom
+from tio_data.io.safe_io import open_regular, read_regular, regular_file_problem
 
 # Box CSVs per split, in the names the releases used (one split: one of them).
 BOX_FILES: dict[str, tuple[str, ...]] = {

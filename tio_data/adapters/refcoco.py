@@ -84,18 +84,18 @@ from tio_data.adapters.base import (
     record_id_text,
     verified_image,
 )
-from tio_data.boxes import (
+from tio_data.core.boxes import (
     check_box_renders,
     coco_xywh_to_xyxy,
     pixel_xyxy,
 )
+from tio_data.core.image_ids import global_image_id, id_in_file_name, lenient_global_id
+from tio_data.core.schema import Provenance, ReferringExpression, Reject
+from tio_data.core.text import clean_text
 from tio_data.errors import TioDataError
-from tio_data.image_ids import global_image_id, id_in_file_name, lenient_global_id
-from tio_data.json_documents import BadJsonItem, iter_json_items
-from tio_data.readers import BadItem
-from tio_data.safe_io import open_regular
-from tio_data.schema import Provenance, ReferringExpression, Reject
-from tio_data.text import clean_text
+from tio_data.io.json_documents import BadJsonItem, iter_json_items
+from tio_data.io.readers import BadItem
+from tio_data.io.safe_io import open_regular
 
 REFER = "refer"
 HUB = "hub"

@@ -45,7 +45,7 @@ What is checked, and the reject reasons (besides the base ones: ``image_missing`
 * ``dialog_empty``: no rounds. ``utterance_empty``: a question or answer that is empty or
   only spaces. ``caption_empty``: the same for the caption.
 
-Texts are kept as the file has them (after :func:`tio_data.text.clean_text`): lower case,
+Texts are kept as the file has them (after :func:`tio_data.core.text.clean_text`): lower case,
 questions without ``?`` and answers without the final period (the task renderer appends
 them, as TiO does), trailing spaces and non-ASCII characters (``what’s``) included, because
 TiO's renderer uses the strings as they are (``question + '?'``). A test dialog's last
@@ -80,12 +80,12 @@ from tio_data.adapters.base import (
     document_parts,
     verified_image,
 )
+from tio_data.core.image_ids import global_image_id, lenient_global_id
+from tio_data.core.schema import DialogRound, Provenance, Reject, VisualDialog
+from tio_data.core.text import clean_text, safe_detail
 from tio_data.errors import InputDriftError, TioDataError
-from tio_data.image_ids import global_image_id, lenient_global_id
-from tio_data.json_documents import BadJsonItem, JsonItem, iter_json_items
-from tio_data.readers import BadItem
-from tio_data.schema import DialogRound, Provenance, Reject, VisualDialog
-from tio_data.text import clean_text, safe_detail
+from tio_data.io.json_documents import BadJsonItem, JsonItem, iter_json_items
+from tio_data.io.readers import BadItem
 
 _FILE_RE = re.compile(r"^visdial_1\.0_(train|val|test)\.json$")
 # The top-level "split" of each file, as the real files spell it (val2018, test2018).

@@ -54,11 +54,11 @@ from tio_data.demo.guesswhat import (
 from tio_data.demo.invig import _invig_hub1_row, _InvigSplitWriters, _InvigState, _make_ref
 from tio_data.demo.scene import _ImageSpec
 from tio_data.demo.writers import _dumps, _gzip_member, _Run
-from tio_data.readers import DEFAULT_MAX_RECORD_BYTES
+from tio_data.io.readers import DEFAULT_MAX_RECORD_BYTES
 
 _BOMB_SIZE = 60_000  # pixels a side claimed by the bomb's header: 3.6e9 pixels, far over the limit
 # Blank bytes after the lines of the CRC-failed member: more than one decompression chunk of the
-# reader (tio_data.readers._OUT_CHUNK, 1 MiB), so its lines come out before the trailer is read.
+# reader (tio_data.io.readers._OUT_CHUNK, 1 MiB), so its lines come out before the trailer is read.
 _CRC_PADDING = 2 << 20
 
 Planted = list[tuple[str, bytes]]  # (expected reason, the line as written)

@@ -12,9 +12,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from tio_data.files import read_json
+from tio_data.config.recipe import load_exclude_list, load_recipe
+from tio_data.core.token_lengths import TokenCounter, resolve_tokenizer
+from tio_data.io.files import read_json
 from tio_data.pipeline.context import BuildContext, resolve_context
-from tio_data.pipeline.executor import ExecutorSpec, executor_session, release_memory, run_tasks
+from tio_data.pipeline.executors import ExecutorSpec, executor_session, release_memory, run_tasks
 from tio_data.pipeline.finalize import finalize
 from tio_data.pipeline.image_stage import list_wanted, merge_index, run_image_task
 from tio_data.pipeline.outdir import (
@@ -27,16 +29,14 @@ from tio_data.pipeline.outdir import (
 )
 from tio_data.pipeline.plan import (
     EmptyTrainingSplitError,
-    analyse,
     check_training_split,
     make_plan,
     shards_of,
 )
+from tio_data.pipeline.pools import analyse
 from tio_data.pipeline.scan import run_scan_task
 from tio_data.pipeline.stages import PlanSummary
 from tio_data.pipeline.write import run_write_task
-from tio_data.recipe import load_exclude_list, load_recipe
-from tio_data.tokens import TokenCounter, resolve_tokenizer
 
 __all__ = [
     "BuildError",

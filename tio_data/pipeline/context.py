@@ -13,12 +13,12 @@ from typing import Literal
 from tio_data import __version__
 from tio_data.adapters import get_adapter
 from tio_data.adapters.base import Adapter, InputFile
+from tio_data.config.recipe import LimitsSpec, Recipe, RecipeError
+from tio_data.core.schema import SCHEMA_VERSION
+from tio_data.core.token_lengths import TokenCounter, folder_sha256
 from tio_data.errors import TioDataError
 from tio_data.pipeline.workdir import WorkDir
 from tio_data.prompts import get_task
-from tio_data.recipe import LimitsSpec, Recipe, RecipeError
-from tio_data.schema import SCHEMA_VERSION
-from tio_data.tokens import TokenCounter, folder_sha256
 
 # The manifest's fingerprint adds this digest of its ``inputs`` (every file read, with its
 # sha256) to :meth:`BuildContext.fingerprint`, which is known before the scan.
@@ -89,7 +89,8 @@ class BuildContext:
     # decode: the scan decodes every image (a build); header: headers only (tio-data plan
     # without --out: fast, but corrupt pixel data is not caught)
     image_check: Literal["decode", "header"] = "decode"
-    # TiO's tokenizer folder (tio_data.tokens.resolve_tokenizer), or None: no token counting
+    # TiO's tokenizer folder (tio_data.core.token_lengths.resolve_tokenizer), or None: no
+    # token counting
     tokenizer: Path | None = None
 
     @property

@@ -28,13 +28,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from tio_data import __version__
-from tio_data.pipeline import prepare_context, scan_and_plan
-from tio_data.pipeline.context import BuildContext
-from tio_data.pipeline.outdir import BuildError, OutputLock, create_out, output_errors, prepare_out
-from tio_data.pipeline.plan import load_scanned, make_plan
-from tio_data.pipeline.scan import scan_paths
-from tio_data.pipeline.stages import PlanSummary, ScanStats, read_stage
-from tio_data.plan_report import (
+from tio_data.outputs.plan_report import (
     PlanReport,
     RecipeRef,
     SampleCount,
@@ -42,6 +36,13 @@ from tio_data.plan_report import (
     SourceSplitRecords,
     SplitSummary,
 )
+from tio_data.pipeline import prepare_context, scan_and_plan
+from tio_data.pipeline.context import BuildContext
+from tio_data.pipeline.outdir import BuildError, OutputLock, create_out, output_errors, prepare_out
+from tio_data.pipeline.plan import make_plan
+from tio_data.pipeline.pools import load_scanned
+from tio_data.pipeline.scan import scan_paths
+from tio_data.pipeline.stages import PlanSummary, ScanStats, read_stage
 
 
 def run_plan(

@@ -12,19 +12,19 @@ import polars as pl
 import pyarrow.parquet as pq
 
 from tio_data import __version__
-from tio_data.dataset_card import split_patterns, write_hub_files
+from tio_data.core.paper import PAPER_TABLE, paper_key
+from tio_data.core.schema import SCHEMA_VERSION
+from tio_data.core.token_lengths import TokenStats
 from tio_data.errors import TioDataError
-from tio_data.files import read_json, sha256_file, tmp_path, write_json
-from tio_data.leakage import EvaluationSet, find_leaks
-from tio_data.manifest import Manifest
-from tio_data.paper import PAPER_TABLE, paper_key
+from tio_data.io.files import read_json, sha256_file, tmp_path, write_json
+from tio_data.outputs.dataset_card import split_patterns, write_hub_files
+from tio_data.outputs.leakage import EvaluationSet, find_leaks
+from tio_data.outputs.manifest import Manifest
 from tio_data.pipeline.context import INPUTS_KEY, BuildContext, inputs_digest
 from tio_data.pipeline.image_stage import stage_summary
 from tio_data.pipeline.plan import EmptyTrainingSplitError
 from tio_data.pipeline.scan import first_task_of_its_file, scan_paths
 from tio_data.pipeline.stages import PlanSummary, ScanStats, ShardStats, read_stage
-from tio_data.schema import SCHEMA_VERSION
-from tio_data.tokens import TokenStats
 
 
 class AccountingError(RuntimeError):

@@ -15,7 +15,7 @@ that shows it giving the path, sorted by sha256); the tasks are fixed slices of 
 task reads an image, checks its bytes are those the scan hashed, verifies it (a full or
 reduced-size decode, or the header alone: ``images.verify``), applies EXIF orientation
 and colour conversion, optionally resizes, encodes once
-(:func:`tio_data.images.prepare_shard_image`), and appends the JPEG to its pack file,
+(:func:`tio_data.core.images.prepare_shard_image`), and appends the JPEG to its pack file,
 with an index row (offset, length, sha256, sizes) or the reason it was refused. The
 driver then merges the task indexes into one table, sorted by source sha256, that the
 write stage looks images up in: writing a shard only copies bytes.
@@ -27,15 +27,14 @@ import hashlib
 import os
 from collections import Counter
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from tio_data.boxes import oriented_size
-from tio_data.files import tmp_path
-from tio_data.images import (
+from tio_data.core.boxes import oriented_size
+from tio_data.core.images import (
     ImageError,
     ImageInfo,
     ImageTransform,
@@ -43,12 +42,11 @@ from tio_data.images import (
     prepare_shard_image,
     read_image,
 )
+from tio_data.io.files import tmp_path
 from tio_data.pipeline.context import BuildContext
+from tio_data.pipeline.pools import Analysis, load_scanned, pool_rows
 from tio_data.pipeline.stages import read_arrow, write_arrow
 from tio_data.pipeline.workdir import is_done, mark_done
-
-if TYPE_CHECKING:
-    from tio_data.pipeline.plan import Analysis
 
 IMAGES_PER_TASK = 256  # fixed: the slices (and so the pack files) do not depend on workers
 
@@ -87,8 +85,6 @@ INDEX_SCHEMA = pa.schema(
 def list_wanted(ctx: BuildContext, a: Analysis) -> int:
     """Write ``wanted.arrow`` from the pools of ``a`` (the plan's own analysis), once: a
     rerun reuses it; returns the number of tasks."""
-    from tio_data.pipeline.plan import load_scanned, pool_rows
-
     wd = ctx.workdir
     if not wd.images_wanted.exists():
         pools = pool_rows(ctx, a)

@@ -32,15 +32,15 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
-from tio_data.dataset_card import CARD, shards_txt_name, wids_index_name
 from tio_data.errors import TioDataError
-from tio_data.files import (
+from tio_data.io.files import (
     dumps,
     read_json,
     remove_stale_temporaries,
     temporary_target,
     write_json,
 )
+from tio_data.outputs.dataset_card import CARD, shards_txt_name, wids_index_name
 from tio_data.pipeline.context import same_configuration
 from tio_data.pipeline.stages import PlanSummary, read_stage
 from tio_data.pipeline.workdir import WorkDir

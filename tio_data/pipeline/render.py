@@ -14,11 +14,9 @@ import json
 import random
 from typing import Any
 
-from tio_data.boxes import box_to_tokens, scale_box
-from tio_data.pipeline.hashing import hash64
-from tio_data.prompts import Draw, RenderError, RenderOptions, TaskRenderer
-from tio_data.recipe import Recipe
-from tio_data.schema import (
+from tio_data.config.recipe import Recipe
+from tio_data.core.boxes import box_to_tokens, scale_box
+from tio_data.core.schema import (
     SCHEMA_VERSION,
     Record,
     Sample,
@@ -26,6 +24,8 @@ from tio_data.schema import (
     SampleTarget,
     safe_key_part,
 )
+from tio_data.pipeline.hashing import hash64
+from tio_data.prompts import Draw, RenderError, RenderOptions, TaskRenderer
 
 # A draw as the scan and plan tables carry it: [style, turn, [choice...]].
 DrawJson = list[Any]
@@ -131,7 +131,7 @@ def render_sample(
         tgt_text=r.tgt_text,
         image=image,
         target=target,
-        tokens=None,  # counted per shard by the write stage (tio_data.tokens)
+        tokens=None,  # counted per shard by the write stage (tio_data.core.token_lengths)
         dialog=record.utterances(),
         provenance=record.provenance,
         record_id=record.record_id,

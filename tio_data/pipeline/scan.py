@@ -25,9 +25,13 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from tio_data.adapters.base import Adapter, ReadContext
+from tio_data.config.recipe import LimitsSpec
+from tio_data.core.images import ImageProber
+from tio_data.core.schema import RECORD_TYPES, Record, Reject, record_from_json
 from tio_data.errors import InputDriftError, UnknownEvaluationImageError
-from tio_data.files import tmp_path
-from tio_data.images import ImageProber
+from tio_data.io.files import tmp_path
+from tio_data.io.readers import Retraction
+from tio_data.io.safe_io import open_regular
 from tio_data.pipeline.context import BuildContext, check_input_size, shown_path
 from tio_data.pipeline.render import expansions, unrenderable
 from tio_data.pipeline.stages import (
@@ -42,10 +46,6 @@ from tio_data.pipeline.stages import (
 )
 from tio_data.pipeline.workdir import is_done, mark_done
 from tio_data.prompts import RenderError, TaskRenderer, get_task
-from tio_data.readers import Retraction
-from tio_data.recipe import LimitsSpec
-from tio_data.safe_io import open_regular
-from tio_data.schema import RECORD_TYPES, Record, Reject, record_from_json
 
 _BATCH = 512
 _EXAMPLES = 3

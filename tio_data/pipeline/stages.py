@@ -8,7 +8,7 @@ each other.
 * plan: ``{split}.parquet`` (:data:`PLAN_SCHEMA`, one row per sample) and ``plan.json``
   (:class:`PlanSummary`);
 * write, per shard: ``{shard}.parquet`` beside the tar (:data:`SHARD_META_SCHEMA`, one
-  row per sample, mirroring :class:`tio_data.schema.Sample`) and ``{shard}.stats.json``
+  row per sample, mirroring :class:`tio_data.core.schema.Sample`) and ``{shard}.stats.json``
   (:class:`ShardStats`).
 """
 
@@ -21,8 +21,8 @@ from typing import Any, TypeVar
 import pyarrow as pa
 from pydantic import BaseModel, ConfigDict, Field
 
-from tio_data.files import read_json, tmp_path, write_json
-from tio_data.manifest import ExclusionCounts, MixingEntry
+from tio_data.io.files import read_json, tmp_path, write_json
+from tio_data.outputs.manifest import ExclusionCounts, MixingEntry
 
 # The scan writes two tables per task, row for row: the index (what the image stage and
 # the plan read for every record: small) and the records (read only for the rows a write

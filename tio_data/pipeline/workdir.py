@@ -33,7 +33,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from tio_data.files import write_json
+from tio_data.io.files import write_json
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,7 @@ split's shortfall against its plan.
 Storage (``shard.storage``): ``per_sample`` writes each sample as ``{key}.jpg`` +
 ``{key}.json``; ``grouped`` writes each run of samples that show the same image (the plan
 keeps them adjacent: ``order: image``) as one item, ``{gkey}.jpg`` once and ``{gkey}.json``
-holding the samples (:class:`tio_data.schema.ImageGroup`).
+holding the samples (:class:`tio_data.core.schema.ImageGroup`).
 """
 
 from __future__ import annotations
@@ -20,8 +20,11 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from tio_data.files import atomic_write_text, dumps, tmp_path
-from tio_data.grouped import group_key
+from tio_data.core.schema import SCHEMA_VERSION, Record, Reject, Sample, SampleImage, SampleTokens
+from tio_data.core.token_lengths import TokenStats, TokenVerdict, apply_policy
+from tio_data.io.files import atomic_write_text, dumps, tmp_path
+from tio_data.io.shard_writer import ShardWriter
+from tio_data.outputs.shard_reader import group_key
 from tio_data.pipeline.context import BuildContext
 from tio_data.pipeline.image_stage import StoredImage, StoredImages
 from tio_data.pipeline.plan import shards_of
@@ -37,9 +40,6 @@ from tio_data.pipeline.stages import (
 )
 from tio_data.pipeline.workdir import is_done, mark_done
 from tio_data.prompts import RenderOptions, get_task
-from tio_data.schema import SCHEMA_VERSION, Record, Reject, Sample, SampleImage, SampleTokens
-from tio_data.shards import ShardWriter
-from tio_data.tokens import TokenStats, TokenVerdict, apply_policy
 
 
 def _sample_image(record: Record, stored: StoredImage) -> SampleImage:

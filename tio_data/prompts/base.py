@@ -22,9 +22,9 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
+from tio_data.core.schema import PixelXYXY, RecordKind
 from tio_data.errors import UnknownNameError
 from tio_data.prompts.core import RenderError, StopForm
-from tio_data.schema import PixelXYXY, RecordKind
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import random
 from typing import ClassVar
 
+from tio_data.core.schema import Caption, VisualDialog
 from tio_data.prompts.base import (
     Draw,
     Rendering,
@@ -20,7 +21,6 @@ from tio_data.prompts.base import (
     register_task,
 )
 from tio_data.prompts.core import make_text_pair
-from tio_data.schema import Caption, VisualDialog
 
 
 class CaptionTask(TaskRenderer):

@@ -1,6 +1,6 @@
 """The OpenImages tasks (spec §4): TiO's detection styles, and the existence question.
 
-Both render a :class:`~tio_data.schema.Detection` (every box of an image with its category)
+Both render a :class:`~tio_data.core.schema.Detection` (every box of an image with its category)
 through :class:`DetectionView`: the record's distinct categories, sorted, and per category
 its boxes as location tokens, sorted by TiO's key ``x1 * 100 + y1`` on normalized
 coordinates (TiO's last OpenImages code sorts the normalized boxes of its records; ties keep
@@ -61,7 +61,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from tio_data.boxes import box_to_tokens, pixel_to_normalized, region_text
+from tio_data.core.boxes import box_to_tokens, pixel_to_normalized, region_text
+from tio_data.core.schema import Detection
 from tio_data.prompts.base import (
     Draw,
     Rendering,
@@ -71,7 +72,6 @@ from tio_data.prompts.base import (
     register_task,
 )
 from tio_data.prompts.core import RenderError, make_text_pair
-from tio_data.schema import Detection
 
 TICKETS = 1 << 32  # a draw's absent-category ticket is in 0 .. TICKETS - 1
 EXISTENCE_DEFAULTS: Mapping[str, str] = {

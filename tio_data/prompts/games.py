@@ -1,7 +1,7 @@
 """The interactive-grounding tasks (spec §4): GuessWhat?! and InViG question, answer and
 grounding, with their stop-question styles.
 
-They render a :class:`~tio_data.schema.GroundingGame` through its flat dialog
+They render a :class:`~tio_data.core.schema.GroundingGame` through its flat dialog
 (:class:`DialogText`: the utterances as TiO's preparation gives them, and the target's
 location tokens). The dialog-level functions (:meth:`DialogTask.turns`,
 :meth:`DialogTask.render_dialog`, :func:`draw_style_and_turn`, :func:`expand`) are what
@@ -16,7 +16,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import ClassVar
 
-from tio_data.boxes import box_to_tokens, region_text
+from tio_data.core.boxes import box_to_tokens, region_text
+from tio_data.core.schema import GroundingGame, PixelXYXY
 from tio_data.prompts.base import (
     Draw,
     Rendering,
@@ -34,7 +35,6 @@ from tio_data.prompts.core import (
     target_index,
     turn_range,
 )
-from tio_data.schema import GroundingGame, PixelXYXY
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,6 @@
 """The LLaVA tasks (spec §4): one task per file of ``LLaVA-Instruct-150K``.
 
-They render a :class:`~tio_data.schema.Conversation` as TiO's prompt code does
+They render a :class:`~tio_data.core.schema.Conversation` as TiO's prompt code does
 (``DataPrompt.llava_*`` in ``tio_core/utils/prompt.py`` of ``jxu124/TiO``), over the flat
 list of turns ``q1, a1, q2, a2, ...`` (``<image>`` markers already removed by the adapter):
 
@@ -26,6 +26,7 @@ from abc import abstractmethod
 from collections.abc import Mapping
 from typing import Any, ClassVar
 
+from tio_data.core.schema import Conversation
 from tio_data.errors import TioDataError
 from tio_data.prompts.base import (
     Draw,
@@ -36,7 +37,6 @@ from tio_data.prompts.base import (
     register_task,
 )
 from tio_data.prompts.core import make_text_pair, turn_range
-from tio_data.schema import Conversation
 
 ANSWER_INSTRUCTION = "answer the question."
 

@@ -1,7 +1,7 @@
 """The RefCOCO-family tasks (spec §4): describe a region, and find the region an
 expression describes.
 
-Both render a :class:`~tio_data.schema.ReferringExpression` through one of its expressions,
+Both render a :class:`~tio_data.core.schema.ReferringExpression` through one of its expressions,
 chosen as TiO's code does it: ``random.choice(features['captions'])``, uniform over the
 ref's sentences, before the (single) style is drawn. The chosen index is the draw's
 ``choice`` (``Draw(style, 0, choice=(expression_index,))``), so keys say which expression a
@@ -23,7 +23,8 @@ import random
 from abc import abstractmethod
 from typing import ClassVar
 
-from tio_data.boxes import box_to_tokens, region_text
+from tio_data.core.boxes import box_to_tokens, region_text
+from tio_data.core.schema import PixelXYXY, ReferringExpression
 from tio_data.prompts.base import (
     Draw,
     Rendering,
@@ -33,7 +34,6 @@ from tio_data.prompts.base import (
     register_task,
 )
 from tio_data.prompts.core import RenderError, make_text_pair
-from tio_data.schema import PixelXYXY, ReferringExpression
 
 
 class _ReferringTask(TaskRenderer):

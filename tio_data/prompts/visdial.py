@@ -1,6 +1,6 @@
 """The VisDial tasks (spec §4): ask the next question, answer the question, caption.
 
-They render a :class:`~tio_data.schema.VisualDialog` exactly as TiO's prompt code does
+They render a :class:`~tio_data.core.schema.VisualDialog` exactly as TiO's prompt code does
 (``DataPrompt.visdial_question`` / ``visdial_answer`` / ``visdial_caption`` in TiO's
 ``tio_core/utils/prompt.py``, read in its repository ``jxu124/TiO``):
 
@@ -28,6 +28,7 @@ from __future__ import annotations
 
 from typing import ClassVar
 
+from tio_data.core.schema import VisualDialog
 from tio_data.prompts.base import (
     Draw,
     Rendering,
@@ -38,7 +39,6 @@ from tio_data.prompts.base import (
 )
 from tio_data.prompts.captions import CaptionTask
 from tio_data.prompts.core import make_text_pair, turn_range
-from tio_data.schema import VisualDialog
 
 
 def visdial_utterances(record: VisualDialog) -> tuple[str, ...]:

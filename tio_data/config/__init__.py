@@ -1,0 +1,1 @@
+"""The build configuration: the recipe model and its guarded YAML loader."""

@@ -1,0 +1,2 @@
+"""Tools run on a finished build: validate, box-language export, FiftyOne dataset,
+inspect report and plots, JSON schemas."""
