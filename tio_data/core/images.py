@@ -52,7 +52,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Generic, Literal, TypeVar
+from typing import Generic, Literal, Protocol, TypeVar
 
 import numpy as np
 from PIL import Image, UnidentifiedImageError
@@ -61,9 +61,6 @@ from tio_data.core.boxes import orient_box, oriented_size
 from tio_data.io import jpeg_codec
 from tio_data.io.files import tmp_path
 from tio_data.io.safe_io import FileTooLargeError, NotRegularFileError, read_regular
-
-if TYPE_CHECKING:
-    from tio_data.config.recipe import ImagesSpec
 
 T = TypeVar("T")
 
@@ -749,6 +746,22 @@ but those have no SIMD code: ``benchmarks/bench_codecs.py`` measures them slower
 power-of-two scale above them plus the resize."""
 
 
+class ImagesSettings(Protocol):
+    """The recipe's ``images`` settings as :meth:`ImageTransform.from_spec` reads them
+    (``config.recipe.ImagesSpec``, a layer above this module)."""
+
+    @property
+    def mode(self) -> Literal["passthrough", "reencode"]: ...
+    @property
+    def max_side(self) -> int | None: ...
+    @property
+    def quality(self) -> int: ...
+    @property
+    def verify(self) -> Literal["full", "draft", "header"]: ...
+    @property
+    def codec(self) -> str: ...
+
+
 @dataclass(frozen=True)
 class ImageTransform:
     """What the recipe asks of every stored image (``recipe.ImagesSpec``, resolved).
@@ -780,7 +793,7 @@ class ImageTransform:
             raise ValueError("passthrough converts with Pillow (its output is pinned)")
 
     @classmethod
-    def from_spec(cls, spec: ImagesSpec) -> ImageTransform:
+    def from_spec(cls, spec: ImagesSettings) -> ImageTransform:
         """The recipe's images settings, ``codec: auto`` resolved to the measured-fastest
         installed backend (:func:`tio_data.io.jpeg_codec.resolve`)."""
         codec = "pillow" if spec.mode == "passthrough" else jpeg_codec.resolve(spec.codec)

@@ -8,7 +8,7 @@ be damaged, or edited by someone who means harm. One place holds the rules they 
 * ``manifest.json`` is a regular file in the folder (not a symlink, FIFO or directory),
   at most :data:`MAX_MANIFEST_BYTES`, valid JSON without a lone surrogate, and valid
   against its schema (:class:`~tio_data.outputs.manifest.Manifest`, or
-  :class:`~tio_data.tools.box_language.ExportManifest` for an export).
+  :class:`~tio_data.outputs.export_manifest.ExportManifest` for an export).
 * Every file name it lists (shards, ``files``) is a plain name in the folder
   (:data:`FILE_NAME_RE`: no ``/``, no ``..``, not absolute, no leading dot), each shard a
   ``.tar`` listed once: a name can never point a read, or an export's write, outside the
@@ -44,6 +44,8 @@ from pydantic import ValidationError
 
 from tio_data.errors import TioDataError
 from tio_data.io.safe_io import NotRegularFileError, file_kind
+from tio_data.outputs.export_manifest import ExportManifest
+from tio_data.outputs.manifest import Manifest
 
 MAX_MANIFEST_BYTES = 64 << 20  # a full TiO build's manifest is about 1 MB
 # A stored image is at most limits.max_image_bytes (64 MiB by default); a group's JSON, an
@@ -161,9 +163,6 @@ def read_build_text(out: Path, name: str, *, max_bytes: int) -> str:
 def load_build_manifest(out: Path | str, *, export: bool | None = None) -> dict[str, Any]:
     """The folder's manifest, checked (module docstring); ``export``: True requires an
     export's manifest, False a build's, None takes either."""
-    from tio_data.outputs.manifest import Manifest
-    from tio_data.tools.box_language import ExportManifest  # export imports this module
-
     out = Path(out)
     if not out.is_dir():
         raise BuildFolderError(f"build folder not found: {out}")

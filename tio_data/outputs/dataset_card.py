@@ -512,7 +512,7 @@ def _box_format_section(export: dict[str, Any]) -> str:
 def export_card_text(export: dict[str, Any], source: dict[str, Any]) -> str:
     """The ``README.md`` of a ``tio-data export``: the source build's card with the
     export's features, the box language and its precision (``export``, the
-    :class:`~tio_data.tools.box_language.ExportManifest` as JSON; ``source``, the build's
+    :class:`~tio_data.outputs.export_manifest.ExportManifest` as JSON; ``source``, the build's
     manifest)."""
     fmt = export["box_format"]["name"]
     recipe = source["recipe"]

@@ -55,11 +55,10 @@ import tarfile
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, BinaryIO, Literal
+from typing import Any, BinaryIO
 
 import pyarrow as pa
 import pyarrow.parquet as pq
-from pydantic import BaseModel, ConfigDict, Field
 from tqdm import tqdm
 
 from tio_data import __version__
@@ -84,6 +83,13 @@ from tio_data.outputs.build_folder import (
     read_member,
 )
 from tio_data.outputs.dataset_card import hub_file_names, write_hub_files
+from tio_data.outputs.export_manifest import (
+    BoxCounts,
+    BoxFormatInfo,
+    ExportManifest,
+    ExportSource,
+    ExportSplit,
+)
 from tio_data.outputs.manifest import ShardInfo, ToolInfo
 from tio_data.pipeline.outdir import (
     OutputLock,
@@ -107,70 +113,6 @@ _MEMBER_RE = re.compile(r"^(?P<key>[A-Za-z0-9_-]+)\.(?P<ext>jpg|json)$")
 class ExportError(TioDataError):
     """A source build that cannot be exported, or an output folder that cannot take the
     export; the message names the folder, shard or sample."""
-
-
-# ---------------------------------------------------------------- the manifest
-
-
-class _M(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-
-class ExportSource(_M):
-    manifest_sha256: str = Field(description="sha256 of the source build's manifest.json")
-    recipe: str
-    recipe_sha256: str
-    fingerprint: dict[str, str] = Field(description="the source build's fingerprint")
-    samples: int
-    train_split: str = Field(description="the split evaluation_images.json is kept out of")
-
-
-class BoxFormatInfo(_M):
-    """The language the boxes are written in (README "Box languages")."""
-
-    name: str
-    example: str
-    units: str
-    axis_order: str
-    rounding: str
-    frame: str
-    source: str = Field(description="the published code the rule was written from")
-
-
-class BoxCounts(_M):
-    boxes: int = Field(description="location-token spans rewritten")
-    from_target_box: int = Field(description="spans that are the target: from target.box")
-    from_tokens: int = Field(
-        description="other spans (detection boxes): decoded from TiO's tokens, within half a "
-        "TiO bin (0.05 % of the side; 0.1 % where TiO's clip acted) before re-encoding"
-    )
-    samples_with_boxes: int
-    targets: int = Field(description="samples whose target.tokens were re-encoded")
-
-
-class ExportSplit(_M):
-    samples: int
-    shards: int
-
-
-class ExportManifest(_M):
-    tool: ToolInfo
-    kind: Literal["export"] = "export"
-    export_version: str
-    schema_version: str = Field(description="the Sample schema version of the source build")
-    fingerprint: dict[str, str] = Field(description="what a rerun must match to reuse DEST")
-    source: ExportSource
-    box_format: BoxFormatInfo
-    storage: Literal["per_sample", "grouped"]
-    samples: int
-    splits: dict[str, ExportSplit]
-    boxes: BoxCounts
-    shards: list[ShardInfo]
-    side_files: dict[str, str] = Field(
-        description="sha256 of each file copied from the build byte for byte (rejects.jsonl, "
-        "evaluation_images.json)"
-    )
-    files: list[str] = Field(description="every file of the export beside manifest.json")
 
 
 def format_info(fmt: BoxFormat) -> BoxFormatInfo:
