@@ -80,6 +80,7 @@ class Run:
 def run(*args: str, timeout: float = TIMEOUT, env: dict[str, str] | None = None) -> Run:
     """``tio-data ARGS``: exit 0, 1 or 2, never a traceback; exit 2 is one ``error:`` line."""
     with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
+        _reset_peak_rss()
         child = subprocess.Popen([*CLI, *args], stdout=out, stderr=err, cwd=REPO, env=env)
         try:
             _, status, usage = _wait4(child.pid, timeout)
@@ -98,6 +99,18 @@ def run(*args: str, timeout: float = TIMEOUT, env: dict[str, str] | None = None)
         lines = [line for line in proc.stderr.splitlines() if line.strip()]
         assert len(lines) == 1 and lines[0].startswith("error: "), proc.stderr[-3000:]
     return Run(proc, usage.ru_maxrss / 1024)
+
+
+def _reset_peak_rss() -> None:
+    """Lower this process's RSS high-water mark to its current RSS (Linux ``clear_refs``
+    5). A child starts from it: Popen's vfork child execs from this process's memory, and
+    the kernel carries that memory's peak into the child's ``ru_maxrss``, so without this
+    every run after a test that once took 1.4 GB in the session reports 1.4 GB."""
+    try:
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")
+    except OSError:
+        pass  # not Linux, or not allowed: the measure is an upper bound
 
 
 def _wait4(pid: int, timeout: float) -> tuple[int, int, resource.struct_rusage]:
