@@ -494,6 +494,7 @@ def assert_same_game(a: GroundingGame, b: GroundingGame, *, category: bool = Tru
     assert a.status == b.status
 
 
+@pytest.mark.slow
 def test_guesswhat_variants_match_primary(demo_sources: Path, tmp_path: Path) -> None:
     root = demo_sources
     primary, rejects, _ = read_source("guesswhat", root, "guesswhat", tmp_path, status=None)
@@ -633,6 +634,7 @@ def read_retracted(
     return games, rejects
 
 
+@pytest.mark.slow
 def test_bad_records_match_expected_rejects(bad_demo_sources: Path, tmp_path: Path) -> None:
     root = bad_demo_sources
     expected = [
@@ -655,6 +657,7 @@ def test_bad_records_match_expected_rejects(bad_demo_sources: Path, tmp_path: Pa
     assert sorted(map(key, got)) == sorted(map(key, expected))
 
 
+@pytest.mark.slow
 def test_bad_records_every_item_accounted_for(
     bad_demo_sources: Path, demo_sources: Path, tmp_path: Path
 ) -> None:

@@ -168,6 +168,7 @@ def pixel_boxes_and_sizes(draw):
     return (coord(w), coord(h), coord(w), coord(h)), w, h
 
 
+@pytest.mark.slow
 @MANY
 @given(pixel_boxes_and_sizes())
 def test_box_to_bins_matches_tio_numpy_reference(args):

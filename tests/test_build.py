@@ -72,6 +72,7 @@ def manifest_of(out: Path) -> dict:
     return json.loads((out / "manifest.json").read_text())
 
 
+@pytest.mark.slow
 def test_build_is_valid_and_complete(built: Path) -> None:
     report = validate_build(built)
     assert report.ok, report.problems
@@ -101,6 +102,7 @@ def test_build_is_valid_and_complete(built: Path) -> None:
     assert all(n.split("-")[0] in {"train", "validation", "test"} for n in names)
 
 
+@pytest.mark.slow
 def test_two_builds_are_byte_identical(sources: Path, built: Path, tmp_path: Path) -> None:
     again = tmp_path / "again"
     run_build(IVG, sources, again, progress=False, keep_work=True)
@@ -108,12 +110,14 @@ def test_two_builds_are_byte_identical(sources: Path, built: Path, tmp_path: Pat
     assert tree_bytes(again) == tree_bytes(built)
 
 
+@pytest.mark.slow
 def test_worker_count_does_not_change_bytes(sources: Path, built: Path, tmp_path: Path) -> None:
     parallel = tmp_path / "parallel"
     run_build(IVG, sources, parallel, workers=2, progress=False)
     assert tree_bytes(parallel) == tree_bytes(built)
 
 
+@pytest.mark.slow
 def test_another_seed_changes_the_draws(sources: Path, built: Path, tmp_path: Path) -> None:
     other = tmp_path / "seed1"
     run_build(IVG, sources, other, seed=1, progress=False)
@@ -125,6 +129,7 @@ def _position(r: dict) -> tuple:
     return (r["source"], r["file"], r["line"], r["row"], r["reason"])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("which", ["ivg", "full"])
 def test_every_record_is_accounted_for(
     bad_sources: Path, which: str, request: pytest.FixtureRequest
@@ -211,6 +216,7 @@ def _sample_image_ids(out: Path, split: str) -> set[str]:
     return ids
 
 
+@pytest.mark.slow
 def test_rejected_evaluation_records_keep_their_images_out_of_train(
     bad_sources: Path, bad_built: Path
 ) -> None:
@@ -263,6 +269,7 @@ def _samples(out: Path, split: str | None = None):
     return list(wds.WebDataset(urls, shardshuffle=False).decode("pil"))
 
 
+@pytest.mark.slow
 def test_evaluation_images_never_in_train(built: Path) -> None:
     m = manifest_of(built)
     assert m["exclusion"]["image_ids_from_evaluation_splits"] > 0
@@ -274,6 +281,7 @@ def test_evaluation_images_never_in_train(built: Path) -> None:
     assert not train & evaluation
 
 
+@pytest.mark.slow
 def test_user_exclude_list(sources: Path, built: Path, tmp_path: Path) -> None:
     train_ids = sorted({s["json"]["image"]["global_id"] for s in _samples(built, "train")})
     ids_file = tmp_path / "test_images.json"
@@ -290,6 +298,7 @@ def test_user_exclude_list(sources: Path, built: Path, tmp_path: Path) -> None:
     }
 
 
+@pytest.mark.slow
 def test_shards_load_with_webdataset(built: Path) -> None:
     samples = _samples(built)
     m = manifest_of(built)
@@ -302,6 +311,7 @@ def test_shards_load_with_webdataset(built: Path) -> None:
     assert "." not in s["__key__"]
 
 
+@pytest.mark.slow
 def test_shards_load_with_datasets(built: Path) -> None:
     datasets = pytest.importorskip("datasets")
     files = {
@@ -324,6 +334,7 @@ def test_rerun_of_a_finished_build_does_nothing(sources: Path, built: Path) -> N
     assert tree_bytes(built) == before
 
 
+@pytest.mark.slow
 def test_resume_after_a_crash_gives_the_same_bytes(
     sources: Path, built: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -389,6 +400,7 @@ def _small_shards_recipe(tmp_path: Path, **replace: str) -> Path:
     return path
 
 
+@pytest.mark.slow
 def test_sigkill_then_rerun_gives_the_same_bytes(sources: Path, tmp_path: Path) -> None:
     """A real kill -9 in the middle of the write stage, then a rerun."""
     import os
@@ -434,6 +446,7 @@ def test_sigkill_then_rerun_gives_the_same_bytes(sources: Path, tmp_path: Path) 
     assert validate_build(out).ok
 
 
+@pytest.mark.slow
 def test_draws_do_not_move_when_records_are_added_or_reordered(
     sources: Path, built: Path, tmp_path: Path
 ) -> None:
@@ -477,6 +490,7 @@ def test_draws_do_not_move_when_records_are_added_or_reordered(
     assert all(b[r] == a[r] for r in b.keys() & a.keys())
 
 
+@pytest.mark.slow
 def test_expand_mode_emits_every_valid_style_and_turn(sources: Path, tmp_path: Path) -> None:
     from collections import defaultdict
 
@@ -520,6 +534,7 @@ def _first_train_jpeg(src: Path) -> tuple[dict, Path]:
     return game, image
 
 
+@pytest.mark.slow
 def test_a_truncated_image_is_rejected_at_scan_time(sources: Path, tmp_path: Path) -> None:
     """The scan decodes every image in full, so a truncated JPEG is a read-stage reject and
     the plan's totals (a multiple of 512 for train) hold."""
@@ -541,6 +556,7 @@ def test_a_truncated_image_is_rejected_at_scan_time(sources: Path, tmp_path: Pat
     assert f"coco.{game['image']['id']}" not in written
 
 
+@pytest.mark.slow
 def test_an_image_that_changes_after_the_scan_is_rejected_before_the_draw(
     sources: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -581,6 +597,7 @@ def test_an_image_that_changes_after_the_scan_is_rejected_before_the_draw(
     assert f"coco.{game['image']['id']}" not in written
 
 
+@pytest.mark.slow
 def test_the_write_stage_opens_no_source_image(
     sources: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -619,6 +636,7 @@ def test_tio_published_evaluation_list_is_accepted(sources: Path, tmp_path: Path
     assert validate_build(out).ok
 
 
+@pytest.mark.slow
 def test_a_duplicated_record_is_rejected_once(sources: Path, tmp_path: Path) -> None:
     import gzip
 
@@ -641,6 +659,7 @@ def test_a_duplicated_record_is_rejected_once(sources: Path, tmp_path: Path) -> 
     assert gw["read"] == gw["rejected"] + gw["excluded"] + gw["not_drawn"] + gw["used"]
 
 
+@pytest.mark.slow
 def test_overwrite_never_empties_a_foreign_folder(sources: Path, tmp_path: Path) -> None:
     out = tmp_path / "mixed"
     run_build(IVG, sources, out, progress=False)
@@ -652,6 +671,7 @@ def test_overwrite_never_empties_a_foreign_folder(sources: Path, tmp_path: Path)
     assert not run_build(IVG, sources, out, overwrite=True, progress=False).skipped
 
 
+@pytest.mark.slow
 def test_output_does_not_depend_on_where_the_sources_live(
     bad_sources: Path, tmp_path: Path
 ) -> None:
@@ -712,6 +732,7 @@ def test_validate_checks_the_structure_of_the_source_text(built: Path, tmp_path:
     assert any("tgt_text has a line break that is not a '- region:' line" in p for p in problems)
 
 
+@pytest.mark.slow
 def test_the_post_build_leak_check_fails_the_build(
     sources: Path, built: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -776,6 +797,7 @@ def test_split_names_are_checked_against_the_sources(sources: Path, tmp_path: Pa
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
 def test_expanded_samples_carry_their_probability_under_tios_draw(
     sources: Path, tmp_path: Path
 ) -> None:
@@ -835,6 +857,7 @@ def test_expanded_samples_carry_their_probability_under_tios_draw(
         assert abs(seen[key] / n - w) < 0.01, (key, seen[key] / n, w)
 
 
+@pytest.mark.slow
 def test_epochs_materialize_independent_draws_in_shards_of_their_own(
     sources: Path, tmp_path: Path
 ) -> None:
@@ -940,6 +963,7 @@ def _one_task_and_many(
     return one, many
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("tree", ["sources", "bad_sources"])
 def test_a_big_json_lines_file_in_several_scan_tasks_gives_the_same_build(
     tree: str, request: pytest.FixtureRequest, tmp_path: Path
@@ -959,6 +983,7 @@ def test_a_big_json_lines_file_in_several_scan_tasks_gives_the_same_build(
     assert tree == "sources" or (tmp_path / "one" / "rejects.jsonl").read_text()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("tree", ["sources", "bad_sources"])
 def test_a_big_json_document_in_several_scan_tasks_gives_the_same_shards(
     tree: str, request: pytest.FixtureRequest, tmp_path: Path

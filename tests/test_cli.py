@@ -13,6 +13,8 @@ from typer.testing import CliRunner
 from tio_data.cli import app
 from tio_data.tools.json_schemas import stale_schemas
 
+pytestmark = pytest.mark.slow  # builds, runs or servers: not in scripts/test.sh --quick
+
 REPO = Path(__file__).resolve().parents[1]
 IVG = REPO / "recipes" / "ivg.yaml"
 runner = CliRunner()

@@ -21,6 +21,8 @@ from cli_runs import MAX_RSS_MIB, cli_build, run_cli, trimmed_recipe
 
 from tio_data.tools.validate import validate_build
 
+pytestmark = pytest.mark.slow  # builds, runs or servers: not in scripts/test.sh --quick
+
 REPO = Path(__file__).resolve().parents[1]
 TIMEOUT = 60  # seconds: a hang fails the test instead of blocking the suite
 

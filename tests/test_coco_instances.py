@@ -288,6 +288,7 @@ splits:
 """
 
 
+@pytest.mark.slow
 def test_end_to_end_build_reads_train_only(tmp_path: Path, demo: tuple[Path, dict, list]) -> None:
     import shutil
     import tarfile

@@ -9,12 +9,15 @@ import shutil
 from pathlib import Path
 
 import polars as pl
+import pytest
 from PIL import Image
 
 from tio_data.adapters.refcoco import load_refs
 from tio_data.demo.hostile import GuessWhatFile, coco_image_info, coco_object, guesswhat_game
 from tio_data.pipeline import run_build
 from tio_data.tools.validate import validate_build
+
+pytestmark = pytest.mark.slow  # builds, runs or servers: not in scripts/test.sh --quick
 
 REPO = Path(__file__).resolve().parents[1]
 FULL = REPO / "recipes" / "full.yaml"

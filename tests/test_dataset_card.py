@@ -109,6 +109,7 @@ def front_matter(out: Path) -> dict[str, Any]:
 # --------------------------------------------------------------------------- the card
 
 
+@pytest.mark.slow
 def test_card_yaml_parses_and_lists_every_shard(per_sample: Path) -> None:
     m = manifest_of(per_sample)
     header = front_matter(per_sample)
@@ -190,6 +191,7 @@ def rows_equal_tar(ds: Any, items: list[tuple[str, dict[str, bytes]]]) -> None:
     assert [r["jpg"]["bytes"] for r in raw] == [f["jpg"] for _, f in items]
 
 
+@pytest.mark.slow
 def test_load_dataset_returns_every_split_with_images_and_boxes(
     per_sample: Path, tmp_path: Path
 ) -> None:
@@ -209,6 +211,7 @@ def test_load_dataset_returns_every_split_with_images_and_boxes(
     assert 0 <= x1 < x2 <= image.size[0] and 0 <= y1 < y2 <= image.size[1]
 
 
+@pytest.mark.slow
 def test_a_shard_whose_first_samples_come_from_one_source_loads(
     demo_sources: Path, tmp_path: Path
 ) -> None:
@@ -271,6 +274,7 @@ def test_a_shard_whose_first_samples_come_from_one_source_loads(
     assert later["source"] == "visdial" and later["target"] is None
 
 
+@pytest.mark.slow
 def test_load_dataset_on_a_grouped_build_gives_image_groups(grouped: Path, tmp_path: Path) -> None:
     """With storage: grouped a row is a tar item, an image group (``json.samples``)."""
     m = manifest_of(grouped)
@@ -330,6 +334,7 @@ def card_snippets(out: Path) -> list[str]:
     return [b.replace('OUT = "path/to/this/folder"', f"OUT = {str(out)!r}") for b in blocks]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("build_name", ["per_sample", "grouped"])
 def test_the_cards_loading_snippets_run(
     build_name: str, request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch, tmp_path: Path

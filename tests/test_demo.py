@@ -139,6 +139,7 @@ def good_invig_rows(root: Path, split: str, n: int | None = None) -> list[dict[s
 # ---------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_same_arguments_give_identical_bytes(tmp_path: Path, clean: DemoSummary) -> None:
     again = write_demo_sources(tmp_path / "again")
     assert tree_hashes(again.root) == tree_hashes(clean.root)
@@ -640,6 +641,7 @@ def gw_target(game: dict[str, Any]) -> dict[str, Any]:
     return next(o for o in game["objects"] if o["id"] == game["object_id"])
 
 
+@pytest.mark.slow
 def test_bad_records_are_listed_and_planted(bad: DemoSummary, clean: DemoSummary) -> None:
     root = bad.root
     rejects = [json.loads(line) for line in (root / REJECTS_FILE).read_text().splitlines()]
@@ -783,6 +785,7 @@ def check_planted_invig(root: Path, clean_root: Path) -> None:
     assert "<BIN_12>" in bad_rows["text_has_location_token"]["dialog"][1][1]
 
 
+@pytest.mark.slow
 def test_scale_two_doubles_the_records(tmp_path: Path, clean: DemoSummary) -> None:
     two = write_demo_sources(tmp_path / "two", 2, bad_records=True)
     assert two.records == {k: 2 * v for k, v in clean.records.items()}
@@ -807,6 +810,7 @@ def test_refuses_a_non_empty_directory_that_is_not_a_demo_tree(tmp_path: Path) -
         write_demo_sources(tmp_path / "notes.txt")
 
 
+@pytest.mark.slow
 def test_overwrites_a_previous_demo_tree(tmp_path: Path, clean: DemoSummary) -> None:
     out = tmp_path / "out"
     write_demo_sources(out, 2, bad_records=True)

@@ -119,6 +119,7 @@ def test_bad_demo_images_are_refused(bad: dict[str, Any]) -> None:
 # ---------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_photo_tree_is_deterministic_and_independent_of_workers(
     photos: Path, tmp_path: Path
 ) -> None:
@@ -127,6 +128,7 @@ def test_photo_tree_is_deterministic_and_independent_of_workers(
     assert tree_sha256(pooled.root) == tree_sha256(photos)
 
 
+@pytest.mark.slow
 def test_photo_records_give_the_real_image_sizes(photos: Path) -> None:
     games = gw_games(photos)
     for game in games:
@@ -220,6 +222,7 @@ def test_photo_background_is_textured_at_several_scales(photos: Path) -> None:
     assert fine > 2 and blocks.std() > 5
 
 
+@pytest.mark.slow
 def test_photo_tree_builds_and_validates(photos: Path, tmp_path: Path) -> None:
     out = tmp_path / "out"
     result = run_build(REPO / "recipes" / "ivg.yaml", photos, out, workers=1, progress=False)

@@ -32,6 +32,8 @@ from tio_data.pipeline import BuildError, run_build
 from tio_data.pipeline.executors import ExecutorSpec, executor_session, run_tasks
 from tio_data.pipeline.executors.ray import MAX_RETRIES, _run_task, output_environment
 
+pytestmark = pytest.mark.slow  # builds, runs or servers: not in scripts/test.sh --quick
+
 REPO = Path(__file__).resolve().parents[1]
 RAY2 = ExecutorSpec("ray", workers=2)
 

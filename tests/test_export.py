@@ -210,6 +210,7 @@ def check_export(source: Path, dest: Path, name: str) -> list[dict[str, Any]]:
     return new_samples
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(BOX_FORMATS))
 def test_every_box_of_the_ivg_build_is_rewritten_and_nothing_else(
     ivg: Path, tmp_path: Path, name: str
@@ -224,6 +225,7 @@ def test_every_box_of_the_ivg_build_is_rewritten_and_nothing_else(
     assert boxes["targets"] == sum(s["target"] is not None for s in samples)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(BOX_FORMATS))
 def test_a_detection_answer_keeps_all_its_boxes_in_grouped_storage(
     detection: Path, tmp_path: Path, name: str
@@ -248,6 +250,7 @@ def test_the_tio_export_is_the_build_with_its_format_named(ivg: Path, tmp_path: 
         assert new == {**old, "box_format": "tio"}
 
 
+@pytest.mark.slow
 def test_the_export_is_deterministic_and_a_rerun_reuses_it(ivg: Path, tmp_path: Path) -> None:
     a, b = tmp_path / "a", tmp_path / "b"
     export_build(ivg, "paligemma", a, overwrite=False, progress=False)
@@ -261,6 +264,7 @@ def test_the_export_is_deterministic_and_a_rerun_reuses_it(ivg: Path, tmp_path: 
     assert files_of(a) == files_of(b)
 
 
+@pytest.mark.slow
 def test_a_killed_export_is_redone(
     ivg: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -297,6 +301,7 @@ def test_a_killed_export_is_redone(
     assert files_of(dest) == files_of(clean)
 
 
+@pytest.mark.slow
 def test_the_output_folder_rules_are_the_builds(ivg: Path, detection: Path, tmp_path: Path) -> None:
     foreign = tmp_path / "foreign"
     foreign.mkdir()
@@ -415,6 +420,7 @@ def _edit_first_sample(dest: Path, edit: Any) -> str:
     return key
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("name", "edit", "problem"),
     [
@@ -475,6 +481,7 @@ def test_validate_checks_the_files_an_export_copied(ivg: Path, tmp_path: Path) -
     assert "evaluation_images.json: sha256 does not match the manifest" in problems
 
 
+@pytest.mark.slow
 def test_validate_finds_an_evaluation_image_in_an_exports_training_split(
     ivg: Path, tmp_path: Path
 ) -> None:
@@ -495,6 +502,7 @@ def test_validate_finds_an_evaluation_image_in_an_exports_training_split(
     assert any("leakage" in p and test_image["global_id"] in p for p in problems), problems
 
 
+@pytest.mark.slow
 def test_an_export_has_a_dataset_card_that_datasets_loads(ivg: Path, tmp_path: Path) -> None:
     import datasets
 

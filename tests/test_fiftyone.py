@@ -222,6 +222,7 @@ def loaded(fo: Any, per_sample: Path, tmp_path_factory: pytest.TempPathFactory) 
     )
 
 
+@pytest.mark.slow
 def test_a_build_loads_one_sample_per_image_with_its_target_boxes(
     fo: Any, loaded: Any, per_sample: Path
 ) -> None:
@@ -271,6 +272,7 @@ def test_a_build_loads_one_sample_per_image_with_its_target_boxes(
     assert loaded.images_written == len(images) and loaded.images_reused == 0
 
 
+@pytest.mark.slow
 def test_a_grouped_build_gives_the_same_dataset_and_reuses_the_media(
     fo: Any, loaded: Any, grouped: Path
 ) -> None:
@@ -283,6 +285,7 @@ def test_a_grouped_build_gives_the_same_dataset_and_reuses_the_media(
     assert b.info["tio_data"]["storage"] == "grouped"
 
 
+@pytest.mark.slow
 def test_a_second_load_of_a_name_is_refused_or_replaces_it(
     fo: Any, loaded: Any, per_sample: Path
 ) -> None:
@@ -306,6 +309,7 @@ def test_a_second_load_of_a_name_is_refused_or_replaces_it(
     assert not [n for n in fo.list_datasets() if ".loading-" in n]
 
 
+@pytest.mark.slow
 def test_a_load_that_fails_midway_leaves_the_old_dataset_and_no_partial_one(
     fo: Any, loaded: Any, per_sample: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -330,6 +334,7 @@ def test_a_load_that_fails_midway_leaves_the_old_dataset_and_no_partial_one(
     assert fo.load_dataset("ivg-per-sample").values("id") == ids
 
 
+@pytest.mark.slow
 def test_the_command_loads_a_build_and_refuses_a_taken_name_in_one_line(
     fo: Any, per_sample: Path
 ) -> None:
@@ -391,6 +396,7 @@ def _copy_with_broken_image(src: Path, dst: Path) -> str:
     return broken
 
 
+@pytest.mark.slow
 def test_a_shard_that_disagrees_with_its_json_or_manifest_is_one_error(
     fo: Any, per_sample: Path, tmp_path: Path
 ) -> None:
@@ -430,6 +436,7 @@ splits:
 """
 
 
+@pytest.mark.slow
 def test_samples_without_a_target_and_images_of_several_sources(
     fo: Any, demo_sources: Path, tmp_path_factory: pytest.TempPathFactory
 ) -> None:
@@ -467,6 +474,7 @@ _SNIPPET = re.compile(
 )
 
 
+@pytest.mark.slow
 def test_the_readme_snippet_runs(
     fo: Any, per_sample: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

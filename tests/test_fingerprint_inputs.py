@@ -29,6 +29,8 @@ import pytest
 
 from tio_data.pipeline.context import inputs_digest
 
+pytestmark = pytest.mark.slow  # builds, runs or servers: not in scripts/test.sh --quick
+
 REPO = Path(__file__).resolve().parents[1]
 TIMEOUT = 120
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png"}

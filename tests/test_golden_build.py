@@ -24,6 +24,8 @@ import pytest
 
 from tio_data.pipeline import run_build
 
+pytestmark = pytest.mark.slow  # builds, runs or servers: not in scripts/test.sh --quick
+
 REPO = Path(__file__).resolve().parents[1]
 
 GOLDEN = {

@@ -192,6 +192,7 @@ def comparable(item: dict) -> tuple:
 # ---------------------------------------------------------------- the format itself
 
 
+@pytest.mark.slow
 def test_the_regrouped_build_is_valid_and_stores_each_image_once_per_shard(
     per_sample: Path, grouped: Path
 ) -> None:
@@ -269,6 +270,7 @@ def _group_key_twice(groups: dict[str, list[Group]]) -> None:
     later.key = first.key
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("plant", "problem"),
     [
@@ -311,6 +313,7 @@ def _parquet_count(out: Path) -> str:
     return f"validation-000000.parquet: {table.num_rows - 1} rows, the shard holds"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("plant", [_manifest_count, _stats_count, _parquet_count])
 def test_a_count_that_disagrees_with_the_grouped_shard_is_one_problem(
     grouped: Path, tmp_path: Path, plant: Callable[[Path], str]
@@ -321,6 +324,7 @@ def test_a_count_that_disagrees_with_the_grouped_shard_is_one_problem(
     assert len(problems) == 1 and problems[0].startswith(problem), problems
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("build", ["grouped", "real_grouped"])
 def test_validation_decodes_each_image_of_a_grouped_build_once(
     build: str, monkeypatch: pytest.MonkeyPatch, request: pytest.FixtureRequest
@@ -350,6 +354,7 @@ def test_validation_decodes_each_image_of_a_grouped_build_once(
 # ---------------------------------------------------------------- expand_groups / webdataset
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("split", ["train", "test"])
 def test_expanding_gives_the_per_sample_items_byte_for_byte(
     per_sample: Path, grouped: Path, split: str
@@ -368,6 +373,7 @@ def test_expanding_gives_the_per_sample_items_byte_for_byte(
         assert len(expanded) == len(reference) > 0
 
 
+@pytest.mark.slow
 def test_a_grouped_build_reads_as_the_per_sample_build_in_image_order(
     image_ordered: Path, real_grouped: Path
 ) -> None:
@@ -456,6 +462,7 @@ def keys_of_split(build: Path, split: str) -> list[str]:
     return [k for t in tables for k in pq.read_table(t, columns=["key"]).column("key").to_pylist()]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("consumers", [1, 2, 4, 6, 7, 12])
 def test_every_sample_once_over_any_number_of_consumers(grouped: Path, consumers: int) -> None:
     """6 train shards: by shard up to 6 consumers, by group beyond."""
@@ -486,6 +493,7 @@ needs_torch = pytest.mark.skipif(
 )
 
 
+@pytest.mark.slow
 @needs_torch
 @pytest.mark.parametrize("name", ["grouped", "real_grouped", "per_sample"])
 def test_a_dataloader_with_two_workers_over_one_shard_yields_every_sample_once(
@@ -503,6 +511,7 @@ def test_a_dataloader_with_two_workers_over_one_shard_yields_every_sample_once(
     assert set(got.values()) == {1}
 
 
+@pytest.mark.slow
 @needs_torch
 def test_ranks_and_workers_cover_every_sample_once(grouped: Path) -> None:
     """2 ranks x 2 workers over 6 shards (by shard) and over the one test shard (by item)."""
@@ -536,6 +545,7 @@ def test_shard_samples_transform_and_pickle(grouped: Path) -> None:
         ShardSamples(grouped)
 
 
+@pytest.mark.slow
 def test_the_reader_imports_without_torch() -> None:
     code = (
         "import sys; sys.modules['torch'] = None\n"

@@ -480,11 +480,13 @@ def records(demo_sources: Path, tmp_path_factory: pytest.TempPathFactory) -> Bui
     return Built(src, tmp / "out", proc, planted, info)
 
 
+@pytest.mark.slow
 def test_records_build_finishes_and_adds_up(records: Built) -> None:
     o = records.outputs
     assert o.manifest["splits"]["train"]["samples"] > 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", RECORD_REJECTS)
 def test_record_is_rejected_with_its_reason_and_position(records: Built, case: str) -> None:
     check_rejected(records, case)
@@ -861,10 +863,12 @@ def files(demo_sources: Path, tmp_path_factory: pytest.TempPathFactory) -> Built
     return Built(src, tmp / "out", proc, planted, info)
 
 
+@pytest.mark.slow
 def test_files_build_finishes_and_adds_up(files: Built) -> None:
     assert files.outputs.manifest["splits"]["train"]["samples"] > 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("case", "reason"), FILE_REJECTS)
 def test_bad_image_file_is_rejected_with_its_reason(files: Built, case: str, reason: str) -> None:
     assert files.planted[case].reason == reason
@@ -910,6 +914,7 @@ def train_file_is_a_directory(demo_sources: Path, tmp_path_factory) -> Built:  #
     return Built(src, tmp / "out", tio_build(hostile_recipe(tmp), src, tmp / "out"), planted)
 
 
+@pytest.mark.slow
 def test_input_path_that_is_a_directory(train_file_is_a_directory: Built) -> None:
     built = train_file_is_a_directory
     if built.proc.returncode == 2:
@@ -940,6 +945,7 @@ def device_and_fifo_inputs(demo_sources: Path, tmp_path_factory) -> Built:  # ty
     return Built(src, tmp / "out", proc, planted)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ["dev_zero", "fifo_jsonl", "fifo_parquet"])
 def test_device_or_fifo_as_input_file(device_and_fifo_inputs: Built, case: str) -> None:
     built = device_and_fifo_inputs
@@ -949,6 +955,7 @@ def test_device_or_fifo_as_input_file(device_and_fifo_inputs: Built, case: str) 
     check_rejected(built, case)
 
 
+@pytest.mark.slow
 def test_file_of_mostly_invalid_records_stops_the_build(demo_sources: Path, tmp_path: Path) -> None:
     src = copy_demo(demo_sources, tmp_path)
     rel = "guesswhat/guesswhat.test.jsonl.gz"
@@ -974,6 +981,7 @@ def _with_train_tasks(text: str, tasks: str) -> str:
     return f"{head}  train:\n    tasks:\n{tasks}  validation:\n{tail}"
 
 
+@pytest.mark.slow
 def test_p_above_one_repeats_records_with_their_own_draws(
     demo_sources: Path, tmp_path: Path
 ) -> None:
@@ -1022,6 +1030,7 @@ RECIPE_ERRORS = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("case", "old", "new", "expected"), RECIPE_ERRORS)
 def test_recipe_mistake_is_one_error_line(
     demo_sources: Path, tmp_path: Path, case: str, old: str, new: str, expected: str
@@ -1035,6 +1044,7 @@ def test_recipe_mistake_is_one_error_line(
     assert expected in error_text(proc), error_text(proc)
 
 
+@pytest.mark.slow
 def test_billion_laughs_recipe_is_refused_fast(demo_sources: Path, tmp_path: Path) -> None:
     from tio_data.config.recipe import RecipeError, load_recipe
 
@@ -1048,6 +1058,7 @@ def test_billion_laughs_recipe_is_refused_fast(demo_sources: Path, tmp_path: Pat
     assert proc.returncode == 2 and "recipe" in error_text(proc)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["directory", pytest.param("fifo", marks=needs_fifo)])
 def test_recipe_path_that_is_not_a_file(demo_sources: Path, tmp_path: Path, kind: str) -> None:
     recipe = tmp_path / "recipe.yaml"

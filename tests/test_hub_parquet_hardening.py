@@ -63,6 +63,7 @@ def not_utf8(values: list[bytes]) -> pa.Array:
     return pa.Array.from_buffers(pa.string(), len(values), binary.buffers())
 
 
+@pytest.mark.slow
 def test_hostile_rows_are_rejected_at_their_row(demo_sources: Path, tmp_path: Path) -> None:
     src = copy_sources(demo_sources, tmp_path)
     path = src / GW
@@ -99,6 +100,7 @@ def test_hostile_rows_are_rejected_at_their_row(demo_sources: Path, tmp_path: Pa
     assert read == n  # every row read: the bad ones as rejects, the rest used or drawn
 
 
+@pytest.mark.slow
 def test_wrong_column_types_stop_the_build(demo_sources: Path, tmp_path: Path) -> None:
     src = copy_sources(demo_sources, tmp_path)
     path = src / GW
@@ -112,6 +114,7 @@ def test_wrong_column_types_stop_the_build(demo_sources: Path, tmp_path: Path) -
     assert not (tmp_path / "out" / "manifest.json").exists()
 
 
+@pytest.mark.slow
 def test_corrupt_row_group_loses_only_itself(demo_sources: Path, tmp_path: Path) -> None:
     src = copy_sources(demo_sources, tmp_path)
     path = src / GW

@@ -16,6 +16,8 @@ from tio_data.core.schema import ImageGroup
 from tio_data.io.files import dumps
 from tio_data.pipeline import run_build
 
+pytestmark = pytest.mark.slow  # builds, runs or servers: not in scripts/test.sh --quick
+
 REPO = Path(__file__).resolve().parents[1]
 IVG = REPO / "recipes" / "ivg.yaml"
 FULL = REPO / "recipes" / "full.yaml"

@@ -263,6 +263,7 @@ def test_dct_reduction_is_the_smallest_scale_still_at_least_the_target() -> None
         assert r == 8 or -(-w // (2 * r)) < tw or -(-h // (2 * r)) < th or 2 * r > min(w, h)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("codec", CODECS)
 @pytest.mark.parametrize(
     ("size", "max_side", "expected"),
@@ -302,6 +303,7 @@ def test_a_passthrough_jpeg_within_max_side_is_stored_as_is(codec: str) -> None:
         assert (shard.width, shard.height, shard.source_width) == (300, 200, 300)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("codec", CODECS)
 @pytest.mark.parametrize("orientation", range(1, 9))
 def test_orientation_is_applied_before_the_resize(codec: str, orientation: int) -> None:
@@ -480,6 +482,7 @@ def verify_damage() -> ModuleType:
     return module
 
 
+@pytest.mark.slow
 def test_every_check_gives_the_full_decodes_verdict_on_damaged_files() -> None:
     study_module = verify_damage()
     bases = study_module.photo_jpegs(1, seed=7)  # one photo in the 6 encodings

@@ -362,6 +362,7 @@ def test_jpeg_bomb_is_refused_from_the_header(no_decoding: None) -> None:
         assert code_of(fn, bomb, max_pixels=MAX_PIXELS) == "image_too_large"
 
 
+@pytest.mark.slow
 def test_png_bomb_is_refused_from_the_header(png_bomb: bytes, no_decoding: None) -> None:
     assert len(png_bomb) < 1_000_000
     for fn in (probe, verify_image, to_shard_jpeg):

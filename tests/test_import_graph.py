@@ -5,6 +5,7 @@ has no cycle, and a module imports only its own package and the layers below it.
 from __future__ import annotations
 
 import ast
+import functools
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "tio_data"
@@ -35,6 +36,7 @@ PIPELINE_FOR_TOOLS = frozenset(
 )
 
 
+@functools.cache
 def module_names() -> dict[str, Path]:
     names = {}
     for path in sorted(PACKAGE.rglob("*.py")):
@@ -64,6 +66,7 @@ def imports_of(path: Path, modules: dict[str, Path]) -> set[str]:
     return found
 
 
+@functools.cache
 def graph() -> dict[str, set[str]]:
     modules = module_names()
     edges = {}

@@ -130,6 +130,7 @@ def test_thumbnail_without_a_box_and_a_frame_mismatch() -> None:
         box_thumbnail(_flat_jpeg((64, 32)), (65, 32), None)
 
 
+@pytest.mark.slow
 def test_thumbnail_box_matches_the_shard_sample(mode_builds: tuple[Path, Path]) -> None:
     """A grid thumbnail's box is the sample's target.box scaled to the thumbnail."""
     out = mode_builds[0]
@@ -150,6 +151,7 @@ def test_thumbnail_box_matches_the_shard_sample(mode_builds: tuple[Path, Path]) 
 # --------------------------------------------------------------------------- escaping
 
 
+@pytest.mark.slow
 def test_sample_texts_are_escaped(mode_builds: tuple[Path, Path]) -> None:
     out = mode_builds[0]
     shown = next(iter(read_samples(out, load_manifest(out), 1).values()))[0]
@@ -160,6 +162,7 @@ def test_sample_texts_are_escaped(mode_builds: tuple[Path, Path]) -> None:
     assert "&lt;b&gt;&amp;amp;&lt;/b&gt;" in card
 
 
+@pytest.mark.slow
 def test_report_is_self_contained_and_deterministic(full_build: Path, tmp_path: Path) -> None:
     a = write_report(full_build, tmp_path / "a.html", per_task=2)
     b = write_report(full_build, tmp_path / "b.html", per_task=2)
@@ -176,6 +179,7 @@ def test_report_is_self_contained_and_deterministic(full_build: Path, tmp_path: 
 # --------------------------------------------------------------------------- selection
 
 
+@pytest.mark.slow
 def test_first_samples_per_split_and_task_in_shard_order(full_build: Path) -> None:
     manifest = load_manifest(full_build)
     shown = read_samples(full_build, manifest, 5)
@@ -381,6 +385,7 @@ def _plant_text(out: Path, text: str) -> str:
     return key
 
 
+@pytest.mark.slow
 def test_report_in_headless_chromium(full_build: Path, tmp_path: Path) -> None:
     from playwright.sync_api import sync_playwright
 

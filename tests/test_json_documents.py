@@ -61,6 +61,7 @@ def test_a_document_cut_short_ends_with_one_bad_item_at_the_next_index(tmp_path:
     assert isinstance(bad, BadItem) and bad.row == 0
 
 
+@pytest.mark.slow
 def test_deep_nesting_is_refused_without_exhausting_memory(tmp_path: Path) -> None:
     path = tmp_path / "deep.json"
     path.write_text("[" + "[" * 100_000)
@@ -144,6 +145,7 @@ _values = st.recursive(
 )
 
 
+@pytest.mark.slow
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     items=st.lists(_values, max_size=6),
@@ -230,6 +232,7 @@ def test_an_item_over_the_limit_is_never_held(tmp_path: Path) -> None:
     assert peak < 6 << 20
 
 
+@pytest.mark.slow
 def test_a_long_string_is_split_in_linear_time(tmp_path: Path) -> None:
     """A 64 MB string item read in 1 KiB reads: each read resumes the string where the
     previous one stopped (the old reader re-lexed it on every read: quadratic)."""

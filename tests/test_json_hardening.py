@@ -22,6 +22,8 @@ from test_hostile import check_outputs, read_samples
 
 from tio_data.demo import write_demo_sources
 
+pytestmark = pytest.mark.slow  # builds, runs or servers: not in scripts/test.sh --quick
+
 REPO = Path(__file__).resolve().parents[1]
 MAX_RECORD_BYTES = 300_000
 GB = 1 << 30

@@ -28,6 +28,8 @@ from test_hostile import check_outputs
 from tio_data.adapters.refcoco import load_refs
 from tio_data.demo.hostile import GuessWhatFile
 
+pytestmark = pytest.mark.slow  # builds, runs or servers: not in scripts/test.sh --quick
+
 REFS = "refcoco/refcoco/refs(unc).p"
 
 

@@ -435,6 +435,7 @@ splits:
 """
 
 
+@pytest.mark.slow
 def test_build_with_llava_and_cc_sbu_align(
     demo: tuple[Path, list[dict[str, Any]]], tmp_path: Path
 ) -> None:

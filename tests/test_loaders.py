@@ -101,6 +101,7 @@ def check_item(
 # --------------------------------------------------------------------------- decoding
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("resize", [None, TIO_INPUT_SIZE])
 def test_wds_pipeline_gives_every_sample_decoded_with_its_box(
     per_sample: Path, resize: tuple[int, int] | None
@@ -113,6 +114,7 @@ def test_wds_pipeline_gives_every_sample_decoded_with_its_box(
         assert item["__url__"].endswith(".tar")
 
 
+@pytest.mark.slow
 def test_the_resize_is_tios_bicubic_warp(per_sample: Path) -> None:
     """TiO warps every image to 512x512 with Pillow's bicubic filter (its
     ``T.Resize((512, 512), BICUBIC)`` on a PIL image is ``Image.resize``)."""
@@ -124,6 +126,7 @@ def test_the_resize_is_tios_bicubic_warp(per_sample: Path) -> None:
     assert TIO_INPUT_SIZE == (512, 512)
 
 
+@pytest.mark.slow
 def test_grouped_and_per_sample_builds_give_the_same_items(per_sample: Path, grouped: Path) -> None:
     a = {i["__key__"]: i for i in wds_pipeline(per_sample, "test")}
     b = {i["__key__"]: i for i in wds_pipeline(grouped, "test")}
@@ -177,6 +180,7 @@ def test_a_sample_without_target_has_no_box(per_sample: Path) -> None:
 # --------------------------------------------------------------------------- torch
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("build_name", ["per_sample", "grouped"])
 @pytest.mark.parametrize("split", ["train", "validation"])  # 3 shards; 1 shard, 2 workers
 def test_torch_loader_with_two_workers_gives_every_sample_once(
@@ -193,6 +197,7 @@ def test_torch_loader_with_two_workers_gives_every_sample_once(
         check_item(item, expected[item["__key__"]], None)
 
 
+@pytest.mark.slow
 def test_torch_batches_of_resized_images(per_sample: Path) -> None:
     import torch
     from torch.utils.data import DataLoader
@@ -236,6 +241,7 @@ def test_wds_pipeline_under_a_dataloader_with_more_workers_than_shards(per_sampl
 # --------------------------------------------------------------------------- wids
 
 
+@pytest.mark.slow
 def test_wids_dataset_random_access(per_sample: Path, grouped: Path) -> None:
     pytest.importorskip("wids")
     expected = samples_of(per_sample, "train")
@@ -258,6 +264,7 @@ def test_wids_dataset_random_access(per_sample: Path, grouped: Path) -> None:
     )
 
 
+@pytest.mark.slow
 def test_wids_reads_shards_in_place_and_never_stale(demo_sources: Path, tmp_path: Path) -> None:
     """No copy, no file beside the shards; a shard rebuilt at the same path is read anew."""
     pytest.importorskip("wids")

@@ -197,6 +197,7 @@ def executed(
     return name, execute(nb, name, demo_build, workdir)
 
 
+@pytest.mark.slow
 def test_notebook_runs(executed: tuple[str, Executed], demo_build: Path) -> None:
     name, result = executed
     if result.failure is not None:
@@ -272,6 +273,7 @@ def test_repository_notebooks_are_stripped() -> None:
     assert check.returncode == 0, check.stdout + check.stderr
 
 
+@pytest.mark.slow
 def test_strip_script_turns_an_executed_notebook_back_into_the_repository_one(
     executed: tuple[str, Executed], tmp_path: Path
 ) -> None:
@@ -290,6 +292,7 @@ def test_strip_script_turns_an_executed_notebook_back_into_the_repository_one(
     assert dirty.read_bytes() == (NOTEBOOKS / name).read_bytes()
 
 
+@pytest.mark.slow
 def test_a_failing_cell_fails_with_its_error_and_the_network_is_closed(
     demo_build: Path, tmp_path: Path
 ) -> None:
@@ -324,6 +327,7 @@ def test_a_failing_cell_fails_with_its_error_and_the_network_is_closed(
     assert outputs_text(result.notebook, "c") == ""
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("text", "error"),
     [

@@ -39,6 +39,8 @@ from tio_data.pipeline.object_store import (
     publish,
 )
 
+pytestmark = pytest.mark.slow  # builds, runs or servers: not in scripts/test.sh --quick
+
 REPO = Path(__file__).resolve().parents[1]
 runner = CliRunner()
 

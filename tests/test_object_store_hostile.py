@@ -21,6 +21,8 @@ from s3_server import moto_backend, serve_s3
 
 from tio_data.pipeline import object_store
 
+pytestmark = pytest.mark.slow  # builds, runs or servers: not in scripts/test.sh --quick
+
 REPO = Path(__file__).resolve().parents[1]
 TIMEOUT = 120
 

@@ -209,6 +209,7 @@ def test_absent_without_vocabulary_or_absent_category_is_a_render_error() -> Non
     assert err.value.code == "no_absent_category"
 
 
+@pytest.mark.slow
 def test_draw_follows_tio_distributions() -> None:
     styles: Counter[int] = Counter()
     ks: Counter[int] = Counter()
@@ -676,6 +677,7 @@ def test_exif_rotated_image_turns_its_boxes(tmp_path: Path) -> None:
 # --------------------------------------------------------------------------- end to end
 
 
+@pytest.mark.slow
 def test_build_with_detection_and_existence(demo, tmp_path: Path) -> None:
     root, counts, expected = demo
     recipe = tmp_path / "oi.yaml"
@@ -730,6 +732,7 @@ splits:
     assert styles == {"where"}
 
 
+@pytest.mark.slow
 def test_a_file_of_several_scan_tasks_is_hashed_once(demo_sources: Path, tmp_path: Path) -> None:
     """A CSV split into buckets is several scan tasks; only the first hashes the file, and
     the manifest gives every one of its entries that hash."""

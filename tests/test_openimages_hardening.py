@@ -139,6 +139,7 @@ def clean(demo_sources: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[
 # --------------------------------------------------------------------------- item 2
 
 
+@pytest.mark.slow
 def test_twenty_thousand_boxes_of_one_category_render_in_linear_cost(
     demo_sources: Path, tmp_path: Path
 ) -> None:
@@ -156,6 +157,7 @@ def test_twenty_thousand_boxes_of_one_category_render_in_linear_cost(
         assert f"there are {count} " in sample["tgt_text"] or "there are only" in sample["tgt_text"]
 
 
+@pytest.mark.slow
 def test_an_image_whose_rows_exceed_the_record_limit_is_one_reject(
     demo_sources: Path, tmp_path: Path, clean: dict[str, Any]
 ) -> None:
@@ -176,6 +178,7 @@ def test_an_image_whose_rows_exceed_the_record_limit_is_one_reject(
     assert acc["used"] == before["used"] - 1
 
 
+@pytest.mark.slow
 def test_expand_refuses_a_record_it_cannot_enumerate_in_bounded_cost(
     demo_sources: Path, tmp_path: Path
 ) -> None:
@@ -254,6 +257,7 @@ def test_a_huge_category_costs_linear_time_outside_expand() -> None:
 # --------------------------------------------------------------------------- item 4
 
 
+@pytest.mark.slow
 def test_a_zero_filled_tail_and_a_binary_line_are_rejects_at_their_lines(
     demo_sources: Path, tmp_path: Path, clean: dict[str, Any]
 ) -> None:
@@ -296,6 +300,7 @@ def test_line_blocks_never_hold_a_line_over_the_limit(tmp_path: Path) -> None:
 # --------------------------------------------------------------------------- BOM, class list
 
 
+@pytest.mark.slow
 def test_a_utf8_bom_on_the_box_csvs_and_the_class_list_is_accepted(
     demo_sources: Path, tmp_path: Path, clean: dict[str, Any]
 ) -> None:
@@ -310,6 +315,7 @@ def test_a_utf8_bom_on_the_box_csvs_and_the_class_list_is_accepted(
     assert manifest["sources"]["openimages"] == clean["sources"]["openimages"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("edit", "expected"),
     [
@@ -331,6 +337,7 @@ def test_a_bad_class_list_is_one_error_naming_the_row(
     assert "\0" not in proc.stderr and "\\x00" not in proc.stderr
 
 
+@pytest.mark.slow
 def test_a_class_list_with_a_huge_zero_filled_tail_is_refused_unread(
     demo_sources: Path, tmp_path: Path
 ) -> None:

@@ -123,6 +123,7 @@ def cli_command(sources: Path, out: Path, *extra: str) -> list[str]:
 # ---------------------------------------------------------------- --overwrite
 
 
+@pytest.mark.slow
 def test_overwrite_keeps_a_shard_the_manifest_does_not_list(
     demo_sources: Path, reference: Reference, tmp_path: Path
 ) -> None:
@@ -137,6 +138,7 @@ def test_overwrite_keeps_a_shard_the_manifest_does_not_list(
     assert tree_bytes(out) == before
 
 
+@pytest.mark.slow
 def test_overwrite_deletes_exactly_what_the_build_wrote(
     demo_sources: Path, reference: Reference, tmp_path: Path
 ) -> None:
@@ -160,6 +162,7 @@ def test_overwrite_deletes_exactly_what_the_build_wrote(
     assert tree_bytes(out) == reference.tree
 
 
+@pytest.mark.slow
 def test_overwrite_of_an_unfinished_build(
     demo_sources: Path, reference: Reference, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -175,6 +178,7 @@ def test_overwrite_of_an_unfinished_build(
     assert tree_bytes(out) == reference.tree
 
 
+@pytest.mark.slow
 def test_an_overwrite_stopped_half_way_never_looks_finished(
     demo_sources: Path, reference: Reference, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -199,6 +203,7 @@ def test_an_overwrite_stopped_half_way_never_looks_finished(
     assert tree_bytes(out) == reference.tree
 
 
+@pytest.mark.slow
 def test_a_work_dir_abandoned_before_its_config_is_ours(
     demo_sources: Path, reference: Reference, tmp_path: Path
 ) -> None:
@@ -223,6 +228,7 @@ def test_a_folder_that_is_not_ours_is_refused(
     assert sorted(p.name for p in out.iterdir()) == ["notes.txt", "train-000000.tar"]
 
 
+@pytest.mark.slow
 def test_resuming_refuses_foreign_entries(
     demo_sources: Path, reference: Reference, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -260,6 +266,7 @@ time.sleep(120)
 """
 
 
+@pytest.mark.slow
 def test_a_lock_held_by_another_process_then_left_stale_by_its_death(
     demo_sources: Path, reference: Reference, tmp_path: Path
 ) -> None:
@@ -283,6 +290,7 @@ def test_a_lock_held_by_another_process_then_left_stale_by_its_death(
     assert tree_bytes(out) == reference.tree
 
 
+@pytest.mark.slow
 def test_a_stale_lock_file_of_a_dead_pid_is_taken_over(
     demo_sources: Path, reference: Reference, tmp_path: Path
 ) -> None:
@@ -368,6 +376,7 @@ def test_a_file_that_is_not_our_lock_is_left_alone(demo_sources: Path, tmp_path:
     assert (out / ".tio-data.lock").read_text() == "my notes"
 
 
+@pytest.mark.slow
 def test_two_builds_at_once_into_one_folder(
     demo_sources: Path, reference: Reference, tmp_path: Path
 ) -> None:
@@ -436,6 +445,7 @@ app(sys.argv[2:])
 """
 
 
+@pytest.mark.slow
 def test_sigkill_during_the_final_cleanup_then_rerun(
     demo_sources: Path, reference: Reference, tmp_path: Path
 ) -> None:
@@ -559,6 +569,7 @@ def _failing_command(cmd: list[str], timeout: float = 120) -> str:
     return lines[0]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("stage", "workers"), [("scan", 1), ("write", 1), ("scan", 2), ("write", 2)]
 )

@@ -47,6 +47,7 @@ def wheel(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
     return whl, run.stdout + run.stderr
 
 
+@pytest.mark.slow
 def test_the_wheel_ships_every_recipe(wheel: tuple[Path, str]) -> None:
     whl, _ = wheel
     names = set(zipfile.ZipFile(whl).namelist())

@@ -861,6 +861,7 @@ _invig_pairs = st.builds(
 SETTINGS = settings(derandomize=True, deadline=None, max_examples=250)
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(_gw_pairs, _invig_pairs, _region)
 def test_renderers_match_tio_reference_on_pairs(gw_pairs, invig_pairs, sbbox):
@@ -870,6 +871,7 @@ def test_renderers_match_tio_reference_on_pairs(gw_pairs, invig_pairs, sbbox):
         compare_with_reference(name, ref_flatten(name, invig_pairs), sbbox)
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(st.lists(_text, max_size=9), _region)
 def test_renderers_match_tio_reference_on_any_flat_list(flat, sbbox):

@@ -471,6 +471,7 @@ def test_quantizer_transcription_matches_the_spec_example():
     assert tio_bbox_to_sbbox([0, 12, 30, 40], 100, 100) == "<bin_1> <bin_120> <bin_300> <bin_400>"
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(referring_expressions(), st.lists(_seed, max_size=3))
 def test_refcoco_tasks_match_tio(record, seeds):
@@ -538,6 +539,7 @@ def test_cc_sbu_align_caption_matches_tio(caption, seeds):
         assert rendered(task, record, draw) == tio_cc_sbu_align_caption(caption, draw.style)
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(st.data(), st.lists(_seed, max_size=3))
 def test_llava_tasks_match_tio(data, seeds):
@@ -582,6 +584,7 @@ def support_key(draw: Draw) -> tuple[int, ...]:
     return (draw.style, draw.choice[0])
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(detections(), _vocabulary, st.lists(_ticket, max_size=3), st.lists(_seed, max_size=4))
 def test_openimages_detection_matches_tio(record, vocabulary, tickets, seeds):
@@ -598,6 +601,7 @@ def test_openimages_detection_matches_tio(record, vocabulary, tickets, seeds):
         )
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(detections(), st.data())
 def test_openimages_detection_random_picks_match_tio(record, data):
@@ -627,6 +631,7 @@ def _csv_box(draw) -> list[float]:
     return [x1, y1, max(x1, draw(_csv_value)), max(y1, draw(_csv_value))]
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(_size, _size, st.lists(_csv_box(), min_size=1, max_size=6))
 def test_openimages_csv_boxes_through_pixels_match_tio(width, height, boxes):
@@ -677,6 +682,7 @@ _template = st.builds(
 )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["openimages_existence", "coco_existence"])
 @SETTINGS
 @given(detections(), _vocabulary, _template, _template, _template, st.lists(_seed, max_size=3))

@@ -64,6 +64,7 @@ def corpus(demo_sources: Path, tmp_path_factory: pytest.TempPathFactory) -> Path
     return root
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("line", "code"), SNIPPETS, ids=[f"README.md:{n}" for n, _ in SNIPPETS])
 def test_readme_snippet_runs(
     line: int, code: str, corpus: Path, monkeypatch: pytest.MonkeyPatch, tmp_path: Path

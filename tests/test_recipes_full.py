@@ -248,6 +248,7 @@ def assert_plan_is_the_build(recipe_path: Path, sources: Path, tmp_path: Path) -
     return report
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("tree", ["demo_sources", "bad_demo_sources"])
 def test_plan_counts_are_the_builds(
     tree: str, request: pytest.FixtureRequest, tmp_path: Path
@@ -260,6 +261,7 @@ def test_plan_counts_are_the_builds(
     assert report.samples_total > 0 and report.splits["train"].samples % 512 == 0
 
 
+@pytest.mark.slow
 def test_plan_counts_are_the_builds_for_full(demo_sources: Path, tmp_path: Path) -> None:
     require_tasks(MIXTURE_TASKS)
     for name, spec in load_recipe(FULL).sources.items():
@@ -268,6 +270,7 @@ def test_plan_counts_are_the_builds_for_full(demo_sources: Path, tmp_path: Path)
     assert_plan_is_the_build(FULL, demo_sources, tmp_path)
 
 
+@pytest.mark.slow
 def test_plan_with_out_is_resumed_by_the_build(demo_sources: Path, tmp_path: Path) -> None:
     """plan --out leaves the scan and plan in OUT/.work; the build then only writes, and
     gives the same output as a build from scratch."""
@@ -431,6 +434,7 @@ def _enough_to_train(recipe_path: Path, sources: Path, tmp_path: Path) -> Path:
     return smaller
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", PAPER_RECIPES + [f"tio/{n}" for n in TIO_RECIPES])
 def test_every_recipe_builds_on_the_demo_sources(
     name: str, demo_sources: Path, tmp_path: Path
@@ -443,6 +447,7 @@ def test_every_recipe_builds_on_the_demo_sources(
     ] == 0
 
 
+@pytest.mark.slow
 def test_full_at_scale_3_reaches_every_source_and_loads_with_datasets(
     demo_scale_3: Path, tmp_path: Path
 ) -> None:
@@ -469,6 +474,7 @@ def test_full_at_scale_3_reaches_every_source_and_loads_with_datasets(
         assert ds[split].num_rows == m["splits"][split]["samples"]
 
 
+@pytest.mark.slow
 def test_the_recipes_existence_wording_reaches_the_samples(
     demo_sources: Path, tmp_path: Path
 ) -> None:
@@ -493,6 +499,7 @@ def test_the_recipes_existence_wording_reaches_the_samples(
     assert {s["tgt_text"] for s in samples} <= {" i do.", " i do not."}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "name", [n for n in PAPER_RECIPES if n != "full"] + [f"tio/{n}" for n in TIO_RECIPES]
 )
@@ -508,6 +515,7 @@ def test_the_ablations_build_at_scale_3(name: str, demo_scale_3: Path, tmp_path:
     ] == 0
 
 
+@pytest.mark.slow
 def test_plan_reads_headers_unless_told_to_decode(demo_sources: Path, tmp_path: Path) -> None:
     """Without --out the plan reads image headers only (fast; a truncated image is counted
     as available); --decode counts it as the build does, rejected."""

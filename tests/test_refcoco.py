@@ -187,6 +187,7 @@ def test_the_adapter_rejects_a_code_running_refs_file(tmp_path: Path) -> None:
     assert not marker.exists()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("protocol", [0, 2, 4, 5])
 def test_every_truncation_of_a_pickle_is_unreadable(tmp_path: Path, protocol: int) -> None:
     data = pickle.dumps(SMALL_REFS, protocol)
@@ -199,6 +200,7 @@ def test_every_truncation_of_a_pickle_is_unreadable(tmp_path: Path, protocol: in
     assert load_refs(path) == SMALL_REFS
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("protocol", [0, 2, 5])
 def test_corrupt_pickles_load_or_are_unreadable(tmp_path: Path, protocol: int) -> None:
     """Flipped bytes never escape as another exception (the fuzz that chose the caught
@@ -698,6 +700,7 @@ splits:
 """
 
 
+@pytest.mark.slow
 def test_end_to_end_build(bad_tree: tuple, tmp_path: Path) -> None:
     root, counts, expected = bad_tree
     recipe = tmp_path / "recipe.yaml"

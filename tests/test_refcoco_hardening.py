@@ -15,11 +15,14 @@ from typing import Any
 
 import pyarrow as pa
 import pyarrow.parquet as pq
+import pytest
 from cli_runs import MAX_RSS_MIB, cli_build, trimmed_recipe
 from test_hostile import check_outputs
 from test_leakage_unknown_images import REFS, copy_demo, first_ref, rejects_of, write_refs
 
 from tio_data.adapters.refcoco import MAX_REF_VALUES, MAX_REFS_OBJECTS, load_refs
+
+pytestmark = pytest.mark.slow  # builds, runs or servers: not in scripts/test.sh --quick
 
 HUB = "variants/refcoco-hub"
 HUB_RECIPE = "sources:\n  refcoco: {adapter: refcoco, path: variants/refcoco-hub}\n"

@@ -26,6 +26,8 @@ from PIL import Image
 
 from tio_data.errors import TioDataError
 
+pytestmark = pytest.mark.slow  # builds, runs or servers: not in scripts/test.sh --quick
+
 REPO = Path(__file__).resolve().parents[1]
 TIMEOUT = 120
 TRAIN = "train-000000.tar"

@@ -41,6 +41,7 @@ def shards_of_image(out: Path) -> dict[str, set[str]]:
     return found
 
 
+@pytest.mark.slow
 def test_each_distinct_image_is_decoded_once(built: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     images = shards_of_image(built)
     assert max(len(s) for s in images.values()) >= 3  # images repeat across shards
@@ -58,6 +59,7 @@ def test_each_distinct_image_is_decoded_once(built: Path, monkeypatch: pytest.Mo
     assert report.images < report.samples / 3
 
 
+@pytest.mark.slow
 def test_a_damaged_copy_of_an_image_seen_intact_is_still_found(built: Path, tmp_path: Path) -> None:
     """The last shard's first sample whose image an earlier shard holds intact: its
     bytes are truncated; the verdict of the intact bytes must not cover them."""

@@ -645,6 +645,7 @@ splits:
 """
 
 
+@pytest.mark.slow
 def test_end_to_end_build(tmp_path: Path, bad_demo: tuple[Path, dict, list]) -> None:
     root, counts, expected = bad_demo
     recipe = tmp_path / "visdial.yaml"
