@@ -25,6 +25,7 @@ from tio_data.pipeline.image_stage import stage_summary
 from tio_data.pipeline.plan import EmptyTrainingSplitError
 from tio_data.pipeline.scan import first_task_of_its_file, scan_paths
 from tio_data.pipeline.stages import PlanSummary, ScanStats, ShardStats, read_stage
+from tio_data.pipeline.workdir import task_rejects
 
 
 class AccountingError(RuntimeError):
@@ -166,7 +167,7 @@ def finalize(ctx: BuildContext) -> dict[str, Any]:
             failed[(g.source, g.uid)].append(g.reason)
             write_rejects[g.reason] += 1
         base = wd.write_base(sh.split, sh.index)
-        reject_files.append(base.with_name(base.name + ".rejects.jsonl"))
+        reject_files.append(task_rejects(base))
 
     train = ctx.recipe.train_split
     if train in plan.splits and samples_by_split[train] == 0:
@@ -175,7 +176,7 @@ def finalize(ctx: BuildContext) -> dict[str, Any]:
             "failed at write time (their images changed or broke after the scan), so there "
             f"is nothing to train on; the reasons are in {wd.work}/write"
         )
-    evaluation_tmp = wd.plan_dir / "evaluation_images.json"
+    evaluation_tmp = wd.plan_evaluation_images
     evaluation = EvaluationSet.read(evaluation_tmp)
     leaks = find_leaks(
         [wd.shard_parquet(s.split, s.index) for s in shards if s.split == train], evaluation

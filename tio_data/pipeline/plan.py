@@ -391,7 +391,7 @@ def make_plan(ctx: BuildContext, analysis: Analysis | None = None) -> PlanSummar
     rejects = [*a.dup_rejects, *image_rejects]
     atomic_write_text(wd.plan_rejects, "".join(r.model_dump_json() + "\n" for r in rejects))
     write_json(
-        wd.plan_dir / "evaluation_images.json",
+        wd.plan_evaluation_images,
         {"image_ids": sorted(evaluation.ids), "sha256": sorted(evaluation.sha256)},
     )
     write_stage(wd.plan_summary, summary)

@@ -44,7 +44,7 @@ from tio_data.pipeline.stages import (
     write_arrow,
     write_stage,
 )
-from tio_data.pipeline.workdir import is_done, mark_done
+from tio_data.pipeline.workdir import is_done, mark_done, task_rejects
 from tio_data.prompts import RenderError, TaskRenderer, get_task
 
 _BATCH = 512
@@ -61,7 +61,7 @@ def scan_paths(base: Path) -> tuple[Path, Path, Path]:
     """(records .arrow, rejects .jsonl, stats .json) of a scan task."""
     return (
         base.with_name(base.name + ".arrow"),
-        base.with_name(base.name + ".rejects.jsonl"),
+        task_rejects(base),
         base.with_name(base.name + ".stats.json"),
     )
 

@@ -94,6 +94,12 @@ class WorkDir:
     def plan_summary(self) -> Path:
         return self.plan_dir / "plan.json"
 
+    @property
+    def plan_evaluation_images(self) -> Path:
+        """The evaluation image set the plan kept out of training, read by finalize's
+        leakage check (and copied to OUT as :attr:`evaluation_images`)."""
+        return self.plan_dir / "evaluation_images.json"
+
     def shard_name(self, split: str, index: int) -> str:
         return f"{split}-{index:06d}"
 
@@ -128,6 +134,11 @@ class WorkDir:
 
 def done_marker(base: Path) -> Path:
     return base.with_name(base.name + ".done")
+
+
+def task_rejects(base: Path) -> Path:
+    """The rejects (JSON lines) of the scan or write task at ``base``."""
+    return base.with_name(base.name + ".rejects.jsonl")
 
 
 def is_done(base: Path) -> bool:

@@ -38,7 +38,7 @@ from tio_data.pipeline.stages import (
     read_stage,
     write_stage,
 )
-from tio_data.pipeline.workdir import is_done, mark_done
+from tio_data.pipeline.workdir import is_done, mark_done, task_rejects
 from tio_data.prompts import RenderOptions, get_task
 
 
@@ -239,7 +239,7 @@ def run_write_task(ctx: BuildContext, index: int) -> int:
     pq.write_table(pa.table(meta, schema=SHARD_META_SCHEMA), tmp)
     tmp.replace(parquet_path)
     atomic_write_text(
-        base.with_name(base.name + ".rejects.jsonl"),
+        task_rejects(base),
         "".join(r.model_dump_json() + "\n" for r in rejects),
     )
     stats = ShardStats(
