@@ -81,7 +81,12 @@ def run(*args: str, timeout: float = TIMEOUT, env: dict[str, str] | None = None)
     """``tio-data ARGS``: exit 0, 1 or 2, never a traceback; exit 2 is one ``error:`` line."""
     with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
         _reset_peak_rss()
-        child = subprocess.Popen([*CLI, *args], stdout=out, stderr=err, cwd=REPO, env=env)
+        peak = tempfile.NamedTemporaryFile(prefix="rss-", delete=False)  # noqa: SIM115
+        peak.close()
+        child = subprocess.Popen(
+            [sys.executable, "-c", _MEASURED, peak.name, *args],
+            stdout=out, stderr=err, cwd=REPO, env=env,
+        )  # fmt: skip
         try:
             _, status, usage = _wait4(child.pid, timeout)
         except subprocess.TimeoutExpired:
@@ -98,7 +103,26 @@ def run(*args: str, timeout: float = TIMEOUT, env: dict[str, str] | None = None)
     if proc.returncode == 2:
         lines = [line for line in proc.stderr.splitlines() if line.strip()]
         assert len(lines) == 1 and lines[0].startswith("error: "), proc.stderr[-3000:]
-    return Run(proc, usage.ru_maxrss / 1024)
+    own = Path(peak.name).read_text()
+    Path(peak.name).unlink()
+    return Run(proc, (int(own) if own else usage.ru_maxrss) / 1024)
+
+
+# ``python -m tio_data.cli ARGS`` that writes its own peak RSS (KiB) to a file at exit: the
+# largest of its own memory's high-water mark (VmHWM: of this process since its exec) and
+# of the workers it waited for. wait4's ru_maxrss would also hold the test process's RSS at
+# the spawn (the vfork child execs from its memory), over 1 GiB late in a full session.
+_MEASURED = """
+import atexit, resource, runpy, sys
+out = sys.argv.pop(1)
+def _peak():
+    hwm = next(int(x.split()[1]) for x in open("/proc/self/status") if x.startswith("VmHWM"))
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    with open(out, "w") as fh:
+        fh.write(str(max(hwm, kids)))
+atexit.register(_peak)
+runpy.run_module("tio_data.cli", run_name="__main__", alter_sys=True)
+"""
 
 
 def _reset_peak_rss() -> None:
