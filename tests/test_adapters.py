@@ -25,9 +25,11 @@ from PIL import Image
 
 from tio_data.adapters import get_adapter
 from tio_data.adapters.base import Adapter, ReadContext, SourceNotFoundError
+from tio_data.config.recipe import SourceSpec
+from tio_data.core.images import embedded_path, to_shard_jpeg, verify_image
+from tio_data.core.schema import GroundingGame, Reject
 from tio_data.errors import TioDataError, UnknownNameError
-from tio_data.images import embedded_path, to_shard_jpeg, verify_image
-from tio_data.readers import (
+from tio_data.io.readers import (
     BadItem,
     JsonLine,
     ParquetRow,
@@ -35,8 +37,6 @@ from tio_data.readers import (
     iter_json_lines,
     iter_parquet_rows,
 )
-from tio_data.recipe import SourceSpec
-from tio_data.schema import GroundingGame, Reject
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "real-samples"
 MAX_PIXELS = 100_000_000
@@ -494,6 +494,7 @@ def assert_same_game(a: GroundingGame, b: GroundingGame, *, category: bool = Tru
     assert a.status == b.status
 
 
+@pytest.mark.slow
 def test_guesswhat_variants_match_primary(demo_sources: Path, tmp_path: Path) -> None:
     root = demo_sources
     primary, rejects, _ = read_source("guesswhat", root, "guesswhat", tmp_path, status=None)
@@ -633,6 +634,7 @@ def read_retracted(
     return games, rejects
 
 
+@pytest.mark.slow
 def test_bad_records_match_expected_rejects(bad_demo_sources: Path, tmp_path: Path) -> None:
     root = bad_demo_sources
     expected = [
@@ -655,6 +657,7 @@ def test_bad_records_match_expected_rejects(bad_demo_sources: Path, tmp_path: Pa
     assert sorted(map(key, got)) == sorted(map(key, expected))
 
 
+@pytest.mark.slow
 def test_bad_records_every_item_accounted_for(
     bad_demo_sources: Path, demo_sources: Path, tmp_path: Path
 ) -> None:
@@ -1220,7 +1223,7 @@ def test_the_record_boundary_gives_each_failure_its_reason(tmp_path: Path) -> No
     """What one record makes Python raise is that record's reject, with a reason per kind;
     anything else (a bug, an interrupt) propagates."""
     from tio_data.adapters.base import InputFile
-    from tio_data.schema import Provenance
+    from tio_data.core.schema import Provenance
 
     adapter = make_adapter("guesswhat", tmp_path, "gw")
     ctx = ReadContext(sources_root=tmp_path, images_dir=tmp_path / "img")

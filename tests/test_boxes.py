@@ -15,7 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from PIL import Image, ImageDraw, ImageOps
 
-from tio_data.boxes import (
+from tio_data.core.boxes import (
     CLIP_HIGH,
     CLIP_LOW,
     DEFAULT_BORDER_TOLERANCE_PX,
@@ -168,6 +168,7 @@ def pixel_boxes_and_sizes(draw):
     return (coord(w), coord(h), coord(w), coord(h)), w, h
 
 
+@pytest.mark.slow
 @MANY
 @given(pixel_boxes_and_sizes())
 def test_box_to_bins_matches_tio_numpy_reference(args):

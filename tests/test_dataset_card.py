@@ -1,4 +1,4 @@
-"""The build folder as a dataset the hub tooling reads (tio_data.dataset_card): the card's
+"""The build folder as a dataset the hub tooling reads (tio_data.outputs.dataset_card): the card's
 YAML, ``datasets.load_dataset(OUT)`` on every split with images and boxes (per-sample and
 grouped), a shard whose first samples all come from one source, the shard lists and
 patterns, the wids index and its random access, the card's own loading snippets."""
@@ -15,7 +15,8 @@ from typing import Any
 import pytest
 import yaml
 
-from tio_data.dataset_card import (
+from tio_data.io.shard_writer import ShardWriter
+from tio_data.outputs.dataset_card import (
     CARD,
     card_features,
     shard_pattern,
@@ -25,7 +26,6 @@ from tio_data.dataset_card import (
     write_hub_files,
 )
 from tio_data.pipeline import run_build
-from tio_data.shards import ShardWriter
 
 datasets = pytest.importorskip("datasets")
 
@@ -109,6 +109,7 @@ def front_matter(out: Path) -> dict[str, Any]:
 # --------------------------------------------------------------------------- the card
 
 
+@pytest.mark.slow
 def test_card_yaml_parses_and_lists_every_shard(per_sample: Path) -> None:
     m = manifest_of(per_sample)
     header = front_matter(per_sample)
@@ -126,7 +127,7 @@ def test_card_yaml_parses_and_lists_every_shard(per_sample: Path) -> None:
 
     data = DatasetCard.load(per_sample / CARD).data
     assert MetadataConfigs.from_dataset_card_data(data)["default"]["data_files"]
-    from tio_data.hf_features import sample_features
+    from tio_data.outputs.hf_features import sample_features
 
     assert DatasetInfosDict.from_dataset_card_data(data)["default"].features == sample_features()
 
@@ -190,10 +191,11 @@ def rows_equal_tar(ds: Any, items: list[tuple[str, dict[str, bytes]]]) -> None:
     assert [r["jpg"]["bytes"] for r in raw] == [f["jpg"] for _, f in items]
 
 
+@pytest.mark.slow
 def test_load_dataset_returns_every_split_with_images_and_boxes(
     per_sample: Path, tmp_path: Path
 ) -> None:
-    from tio_data.hf_features import sample_features
+    from tio_data.outputs.hf_features import sample_features
 
     m = manifest_of(per_sample)
     ds = load(per_sample, tmp_path / "hf")
@@ -209,6 +211,7 @@ def test_load_dataset_returns_every_split_with_images_and_boxes(
     assert 0 <= x1 < x2 <= image.size[0] and 0 <= y1 < y2 <= image.size[1]
 
 
+@pytest.mark.slow
 def test_a_shard_whose_first_samples_come_from_one_source_loads(
     demo_sources: Path, tmp_path: Path
 ) -> None:
@@ -271,6 +274,7 @@ def test_a_shard_whose_first_samples_come_from_one_source_loads(
     assert later["source"] == "visdial" and later["target"] is None
 
 
+@pytest.mark.slow
 def test_load_dataset_on_a_grouped_build_gives_image_groups(grouped: Path, tmp_path: Path) -> None:
     """With storage: grouped a row is a tar item, an image group (``json.samples``)."""
     m = manifest_of(grouped)
@@ -330,6 +334,7 @@ def card_snippets(out: Path) -> list[str]:
     return [b.replace('OUT = "path/to/this/folder"', f"OUT = {str(out)!r}") for b in blocks]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("build_name", ["per_sample", "grouped"])
 def test_the_cards_loading_snippets_run(
     build_name: str, request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch, tmp_path: Path

@@ -1,4 +1,4 @@
-"""Grouped storage: the reader (tio_data.grouped) and its validation.
+"""Grouped storage: the reader (tio_data.outputs.shard_reader) and its validation.
 
 A per-sample demo build is regrouped here into grouped shards (each shard's samples
 gathered by image into ImageGroup items, written with the project's ShardWriter, the
@@ -25,8 +25,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from tio_data.files import dumps, write_json
-from tio_data.grouped import (
+from tio_data.core.schema import SCHEMA_VERSION, ImageGroup, Sample
+from tio_data.io.files import dumps, write_json
+from tio_data.io.shard_writer import ShardWriter
+from tio_data.outputs.shard_reader import (
     GroupedShardError,
     ShardReader,
     expand_groups,
@@ -36,9 +38,7 @@ from tio_data.grouped import (
 )
 from tio_data.pipeline import run_build
 from tio_data.pipeline.stages import SHARD_META_SCHEMA
-from tio_data.schema import SCHEMA_VERSION, ImageGroup, Sample
-from tio_data.shards import ShardWriter
-from tio_data.validate import PARQUET_COLUMNS, validate_build
+from tio_data.tools.validate import PARQUET_COLUMNS, validate_build
 
 REPO = Path(__file__).resolve().parents[1]
 IVG = REPO / "recipes" / "ivg.yaml"
@@ -192,6 +192,7 @@ def comparable(item: dict) -> tuple:
 # ---------------------------------------------------------------- the format itself
 
 
+@pytest.mark.slow
 def test_the_regrouped_build_is_valid_and_stores_each_image_once_per_shard(
     per_sample: Path, grouped: Path
 ) -> None:
@@ -269,6 +270,7 @@ def _group_key_twice(groups: dict[str, list[Group]]) -> None:
     later.key = first.key
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("plant", "problem"),
     [
@@ -311,6 +313,7 @@ def _parquet_count(out: Path) -> str:
     return f"validation-000000.parquet: {table.num_rows - 1} rows, the shard holds"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("plant", [_manifest_count, _stats_count, _parquet_count])
 def test_a_count_that_disagrees_with_the_grouped_shard_is_one_problem(
     grouped: Path, tmp_path: Path, plant: Callable[[Path], str]
@@ -321,11 +324,12 @@ def test_a_count_that_disagrees_with_the_grouped_shard_is_one_problem(
     assert len(problems) == 1 and problems[0].startswith(problem), problems
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("build", ["grouped", "real_grouped"])
 def test_validation_decodes_each_image_of_a_grouped_build_once(
     build: str, monkeypatch: pytest.MonkeyPatch, request: pytest.FixtureRequest
 ) -> None:
-    from tio_data import validate
+    from tio_data.tools import validate
 
     grouped = request.getfixturevalue(build)
 
@@ -350,6 +354,7 @@ def test_validation_decodes_each_image_of_a_grouped_build_once(
 # ---------------------------------------------------------------- expand_groups / webdataset
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("split", ["train", "test"])
 def test_expanding_gives_the_per_sample_items_byte_for_byte(
     per_sample: Path, grouped: Path, split: str
@@ -368,6 +373,7 @@ def test_expanding_gives_the_per_sample_items_byte_for_byte(
         assert len(expanded) == len(reference) > 0
 
 
+@pytest.mark.slow
 def test_a_grouped_build_reads_as_the_per_sample_build_in_image_order(
     image_ordered: Path, real_grouped: Path
 ) -> None:
@@ -456,6 +462,7 @@ def keys_of_split(build: Path, split: str) -> list[str]:
     return [k for t in tables for k in pq.read_table(t, columns=["key"]).column("key").to_pylist()]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("consumers", [1, 2, 4, 6, 7, 12])
 def test_every_sample_once_over_any_number_of_consumers(grouped: Path, consumers: int) -> None:
     """6 train shards: by shard up to 6 consumers, by group beyond."""
@@ -486,6 +493,7 @@ needs_torch = pytest.mark.skipif(
 )
 
 
+@pytest.mark.slow
 @needs_torch
 @pytest.mark.parametrize("name", ["grouped", "real_grouped", "per_sample"])
 def test_a_dataloader_with_two_workers_over_one_shard_yields_every_sample_once(
@@ -493,7 +501,7 @@ def test_a_dataloader_with_two_workers_over_one_shard_yields_every_sample_once(
 ) -> None:
     from torch.utils.data import DataLoader
 
-    from tio_data.grouped import ShardSamples
+    from tio_data.outputs.shard_reader import ShardSamples
 
     build = request.getfixturevalue(name)
     assert len(split_shards(build, "test")) == 1
@@ -503,12 +511,13 @@ def test_a_dataloader_with_two_workers_over_one_shard_yields_every_sample_once(
     assert set(got.values()) == {1}
 
 
+@pytest.mark.slow
 @needs_torch
 def test_ranks_and_workers_cover_every_sample_once(grouped: Path) -> None:
     """2 ranks x 2 workers over 6 shards (by shard) and over the one test shard (by item)."""
     from torch.utils.data import DataLoader
 
-    from tio_data.grouped import ShardSamples
+    from tio_data.outputs.shard_reader import ShardSamples
 
     for split in ("train", "test"):
         got: Counter[str] = Counter()
@@ -524,7 +533,7 @@ def test_ranks_and_workers_cover_every_sample_once(grouped: Path) -> None:
 def test_shard_samples_transform_and_pickle(grouped: Path) -> None:
     """A spawned worker gets the dataset pickled: the class is found by name, and the
     rank travels with it."""
-    from tio_data.grouped import ShardSamples
+    from tio_data.outputs.shard_reader import ShardSamples
 
     ds = ShardSamples(grouped, "test", rank=1, world_size=2, transform=len)
     copy = pickle.loads(pickle.dumps(ds))
@@ -536,10 +545,11 @@ def test_shard_samples_transform_and_pickle(grouped: Path) -> None:
         ShardSamples(grouped)
 
 
+@pytest.mark.slow
 def test_the_reader_imports_without_torch() -> None:
     code = (
         "import sys; sys.modules['torch'] = None\n"
-        "import tio_data.grouped as g, tio_data.validate\n"
+        "import tio_data.outputs.shard_reader as g, tio_data.tools.validate\n"
         "try:\n    g.ShardSamples\nexcept ImportError as e:\n    print(e)\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

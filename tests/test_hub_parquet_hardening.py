@@ -4,7 +4,7 @@ everywhere, nested nulls, huge strings and lists (over ``limits.max_record_bytes
 inf/nan boxes, a corrupt row group, or whose columns have the wrong types. Each bad row
 is a reject at its row with its reason and the rest of the file is read; a file whose
 schema is not the layout stops the build with one ``error:`` line (the schema-drift rule,
-``limits.max_invalid_share``). Unit tests of :func:`tio_data.readers.iter_parquet_rows`
+``limits.max_invalid_share``). Unit tests of :func:`tio_data.io.readers.iter_parquet_rows`
 pin the reader's side.
 """
 
@@ -22,7 +22,7 @@ import pyarrow.parquet as pq
 import pytest
 from cli_runs import MAX_RSS_MIB, cli_build
 
-from tio_data.readers import BadItem, ParquetRow, iter_parquet_rows
+from tio_data.io.readers import BadItem, ParquetRow, iter_parquet_rows
 
 REPO = Path(__file__).resolve().parents[1]
 GW = "variants/guesswhat-hub/data/train-00000-of-00001.parquet"
@@ -63,6 +63,7 @@ def not_utf8(values: list[bytes]) -> pa.Array:
     return pa.Array.from_buffers(pa.string(), len(values), binary.buffers())
 
 
+@pytest.mark.slow
 def test_hostile_rows_are_rejected_at_their_row(demo_sources: Path, tmp_path: Path) -> None:
     src = copy_sources(demo_sources, tmp_path)
     path = src / GW
@@ -99,6 +100,7 @@ def test_hostile_rows_are_rejected_at_their_row(demo_sources: Path, tmp_path: Pa
     assert read == n  # every row read: the bad ones as rejects, the rest used or drawn
 
 
+@pytest.mark.slow
 def test_wrong_column_types_stop_the_build(demo_sources: Path, tmp_path: Path) -> None:
     src = copy_sources(demo_sources, tmp_path)
     path = src / GW
@@ -112,6 +114,7 @@ def test_wrong_column_types_stop_the_build(demo_sources: Path, tmp_path: Path) -
     assert not (tmp_path / "out" / "manifest.json").exists()
 
 
+@pytest.mark.slow
 def test_corrupt_row_group_loses_only_itself(demo_sources: Path, tmp_path: Path) -> None:
     src = copy_sources(demo_sources, tmp_path)
     path = src / GW

@@ -23,8 +23,8 @@ import numpy as np
 import pytest
 from PIL import Image, ImageFile, ImageOps, JpegImagePlugin, PngImagePlugin
 
-from tio_data import images
-from tio_data.images import (
+from tio_data.core import images
+from tio_data.core.images import (
     JPEG_QUALITY,
     ErrorCachingLRU,
     ImageError,
@@ -362,6 +362,7 @@ def test_jpeg_bomb_is_refused_from_the_header(no_decoding: None) -> None:
         assert code_of(fn, bomb, max_pixels=MAX_PIXELS) == "image_too_large"
 
 
+@pytest.mark.slow
 def test_png_bomb_is_refused_from_the_header(png_bomb: bytes, no_decoding: None) -> None:
     assert len(png_bomb) < 1_000_000
     for fn in (probe, verify_image, to_shard_jpeg):

@@ -19,7 +19,9 @@ import pytest
 from cli_runs import cli_build
 from s3_server import moto_backend, serve_s3
 
-from tio_data import object_store
+from tio_data.pipeline import object_store
+
+pytestmark = pytest.mark.slow  # builds, runs or servers: not in scripts/test.sh --quick
 
 REPO = Path(__file__).resolve().parents[1]
 TIMEOUT = 120

@@ -25,7 +25,9 @@ from tio_data.adapters.openimages import (
     bucket_of,
     read_class_list,
 )
-from tio_data.boxes import orient_box
+from tio_data.config.recipe import SourceSpec
+from tio_data.core.boxes import orient_box
+from tio_data.core.schema import Detection, ImageRef, ObjectAnn, Provenance, Reject
 from tio_data.demo.openimages import (
     EXTRA_CLASSES,
     LABELS,
@@ -37,9 +39,7 @@ from tio_data.demo.tree import _write_invig
 from tio_data.demo.writers import _Run
 from tio_data.pipeline import run_build
 from tio_data.prompts import Draw, RenderError, RenderOptions, get_task
-from tio_data.recipe import SourceSpec
-from tio_data.schema import Detection, ImageRef, ObjectAnn, Provenance, Reject
-from tio_data.validate import validate_build
+from tio_data.tools.validate import validate_build
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "real-samples" / "openimages"
 REAL_CSV = REAL / "test-annotations-bbox.csv"
@@ -209,6 +209,7 @@ def test_absent_without_vocabulary_or_absent_category_is_a_render_error() -> Non
     assert err.value.code == "no_absent_category"
 
 
+@pytest.mark.slow
 def test_draw_follows_tio_distributions() -> None:
     styles: Counter[int] = Counter()
     ks: Counter[int] = Counter()
@@ -676,6 +677,7 @@ def test_exif_rotated_image_turns_its_boxes(tmp_path: Path) -> None:
 # --------------------------------------------------------------------------- end to end
 
 
+@pytest.mark.slow
 def test_build_with_detection_and_existence(demo, tmp_path: Path) -> None:
     root, counts, expected = demo
     recipe = tmp_path / "oi.yaml"
@@ -730,6 +732,7 @@ splits:
     assert styles == {"where"}
 
 
+@pytest.mark.slow
 def test_a_file_of_several_scan_tasks_is_hashed_once(demo_sources: Path, tmp_path: Path) -> None:
     """A CSV split into buckets is several scan tasks; only the first hashes the file, and
     the manifest gives every one of its entries that hash."""

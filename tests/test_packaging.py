@@ -12,7 +12,7 @@ import pytest
 from typer.testing import CliRunner
 
 from tio_data.cli import app
-from tio_data.recipe import (
+from tio_data.config.recipe import (
     BUNDLED_RECIPES,
     RecipeError,
     bundled_recipe_names,
@@ -47,6 +47,7 @@ def wheel(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
     return whl, run.stdout + run.stderr
 
 
+@pytest.mark.slow
 def test_the_wheel_ships_every_recipe(wheel: tuple[Path, str]) -> None:
     whl, _ = wheel
     names = set(zipfile.ZipFile(whl).namelist())

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pytest
 
-from tio_data.dataset_card import write_hub_files
+from tio_data.outputs.dataset_card import write_hub_files
 from tio_data.pipeline import run_build
 
 REPO = Path(__file__).resolve().parents[1]
@@ -64,6 +64,7 @@ def corpus(demo_sources: Path, tmp_path_factory: pytest.TempPathFactory) -> Path
     return root
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("line", "code"), SNIPPETS, ids=[f"README.md:{n}" for n, _ in SNIPPETS])
 def test_readme_snippet_runs(
     line: int, code: str, corpus: Path, monkeypatch: pytest.MonkeyPatch, tmp_path: Path

@@ -28,14 +28,14 @@ from tio_data.adapters.refcoco import (
     RefsUnreadableError,
     load_refs,
 )
+from tio_data.config.recipe import SourceSpec
+from tio_data.core.schema import ImageRef, Provenance, ReferringExpression, Reject
 from tio_data.demo.refcoco import REFCOCO_HUB_SCHEMA, write_refcoco
 from tio_data.demo.writers import _Run
 from tio_data.errors import TioDataError
 from tio_data.pipeline import run_build
 from tio_data.prompts import Draw, RenderError, RenderOptions, get_task, tasks_for
-from tio_data.recipe import SourceSpec
-from tio_data.schema import ImageRef, Provenance, ReferringExpression, Reject
-from tio_data.validate import validate_build
+from tio_data.tools.validate import validate_build
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "real-samples" / "refcoco"
 REFCOCO = "refcoco/refcoco"
@@ -187,6 +187,7 @@ def test_the_adapter_rejects_a_code_running_refs_file(tmp_path: Path) -> None:
     assert not marker.exists()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("protocol", [0, 2, 4, 5])
 def test_every_truncation_of_a_pickle_is_unreadable(tmp_path: Path, protocol: int) -> None:
     data = pickle.dumps(SMALL_REFS, protocol)
@@ -199,6 +200,7 @@ def test_every_truncation_of_a_pickle_is_unreadable(tmp_path: Path, protocol: in
     assert load_refs(path) == SMALL_REFS
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("protocol", [0, 2, 5])
 def test_corrupt_pickles_load_or_are_unreadable(tmp_path: Path, protocol: int) -> None:
     """Flipped bytes never escape as another exception (the fuzz that chose the caught
@@ -698,6 +700,7 @@ splits:
 """
 
 
+@pytest.mark.slow
 def test_end_to_end_build(bad_tree: tuple, tmp_path: Path) -> None:
     root, counts, expected = bad_tree
     recipe = tmp_path / "recipe.yaml"

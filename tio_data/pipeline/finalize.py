@@ -12,19 +12,20 @@ import polars as pl
 import pyarrow.parquet as pq
 
 from tio_data import __version__
-from tio_data.dataset_card import split_patterns, write_hub_files
+from tio_data.core.paper import PAPER_TABLE, paper_key
+from tio_data.core.schema import SCHEMA_VERSION
+from tio_data.core.token_lengths import TokenStats
 from tio_data.errors import TioDataError
-from tio_data.files import read_json, sha256_file, tmp_path, write_json
-from tio_data.leakage import EvaluationSet, find_leaks
-from tio_data.manifest import Manifest
-from tio_data.paper import PAPER_TABLE, paper_key
+from tio_data.io.files import read_json, sha256_file, tmp_path, write_json
+from tio_data.outputs.dataset_card import split_patterns, write_hub_files
+from tio_data.outputs.leakage import EvaluationSet, find_leaks
+from tio_data.outputs.manifest import Manifest
 from tio_data.pipeline.context import INPUTS_KEY, BuildContext, inputs_digest
 from tio_data.pipeline.image_stage import stage_summary
 from tio_data.pipeline.plan import EmptyTrainingSplitError
 from tio_data.pipeline.scan import first_task_of_its_file, scan_paths
 from tio_data.pipeline.stages import PlanSummary, ScanStats, ShardStats, read_stage
-from tio_data.schema import SCHEMA_VERSION
-from tio_data.tokens import TokenStats
+from tio_data.pipeline.workdir import task_rejects
 
 
 class AccountingError(RuntimeError):
@@ -166,7 +167,7 @@ def finalize(ctx: BuildContext) -> dict[str, Any]:
             failed[(g.source, g.uid)].append(g.reason)
             write_rejects[g.reason] += 1
         base = wd.write_base(sh.split, sh.index)
-        reject_files.append(base.with_name(base.name + ".rejects.jsonl"))
+        reject_files.append(task_rejects(base))
 
     train = ctx.recipe.train_split
     if train in plan.splits and samples_by_split[train] == 0:
@@ -175,7 +176,7 @@ def finalize(ctx: BuildContext) -> dict[str, Any]:
             "failed at write time (their images changed or broke after the scan), so there "
             f"is nothing to train on; the reasons are in {wd.work}/write"
         )
-    evaluation_tmp = wd.plan_dir / "evaluation_images.json"
+    evaluation_tmp = wd.plan_evaluation_images
     evaluation = EvaluationSet.read(evaluation_tmp)
     leaks = find_leaks(
         [wd.shard_parquet(s.split, s.index) for s in shards if s.split == train], evaluation
