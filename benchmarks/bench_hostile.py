@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import os
 import pickle
 import shutil
@@ -271,6 +272,21 @@ CASES: dict[str, tuple[tuple[str, ...], Callable[[Path], None]]] = {
 }
 
 
+def _edit(case: str, tree: Path) -> None:
+    CASES[case][1](tree)
+
+
+def _in_a_child(case: str, tree: Path) -> None:
+    """Write ``case`` into ``tree`` in a spawned process: writing a 300 MB document grows a
+    process to GBs, and Linux carries a parent's RSS at fork into its children's
+    ``ru_maxrss``, so every later build would report this process's size, not its own."""
+    child = multiprocessing.get_context("spawn").Process(target=_edit, args=(case, tree))
+    child.start()
+    child.join()
+    if child.exitcode != 0:
+        raise SystemExit(f"writing the case failed (exit {child.exitcode})")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--only", nargs="*", help="case names (substrings) to run")
@@ -289,7 +305,7 @@ def main() -> None:
         rows = []
         print(f"{'case':42} {'seconds':>8} {'x clean':>8} {'RSS MiB':>8} {'rc':>3} "
           f"{'samples':>8}  outcome")
-        for name, (keep, edit) in cases.items():
+        for name, (keep, _) in cases.items():
             recipe = _recipe(root, keep)
             if keep not in baselines:
                 baselines[keep] = _build(recipe, demo, root / f"clean-{len(baselines)}")
@@ -298,7 +314,7 @@ def main() -> None:
                       f"{b.rss_mib:8.0f} {b.rc:3} {b.samples:8}")
             tree = root / "tree"
             shutil.copytree(demo, tree)
-            edit(tree)
+            _in_a_child(name, tree)
             run = _build(recipe, tree, root / "out")
             base = baselines[keep]
             added = run.rejects - base.rejects
