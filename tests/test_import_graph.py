@@ -20,6 +20,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("prompts",),  # the prompt language and the task registry
     ("config",),  # the recipe (names the tasks, so above prompts)
     ("adapters",),  # one module per source: records from the official files
+    ("sources",),  # the catalog of where sources are published, the lock, the tree check
     ("outputs",),  # the files of a build folder: written by the pipeline, read by tools
     ("pipeline",),  # scan, images, plan, write, finalize; executors; object store
     ("tools", "loaders", "demo"),  # on finished builds / for trainers / demo sources
