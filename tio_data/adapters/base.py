@@ -46,11 +46,36 @@ from tio_data.io.readers import (
     JsonLine,
     ParquetRow,
     Retraction,
+    iter_arrow_rows,
     iter_json_lines,
     iter_parquet_rows,
     json_lines_size_hint,
+    saved_dataset_files,
 )
 from tio_data.io.safe_io import UnsafePathError, confine
+
+ARCHIVE_FOLDERS = frozenset(
+    {
+        "train2014",  # COCO's train2014.zip, val2014.zip, train2017.zip
+        "val2014",
+        "train2017",
+        "VisualDialog_val2018",  # VisDial's own image zips
+        "VisualDialog_test2018",
+        "train",  # OpenImages' image folders, {split}/{ImageID}.jpg
+        "validation",
+        "test",
+    }
+)
+"""The top folders of the official image archives: an adapter finds each under its
+documented place, or at the source folder or the sources root where unzipping puts it
+(:meth:`Adapter.folder_base`)."""
+
+
+def _relative(root: Path, path: Path) -> str:
+    try:
+        return path.relative_to(root).as_posix()
+    except ValueError:
+        return str(path)
 
 
 class SourceNotFoundError(TioDataError, FileNotFoundError):
@@ -333,9 +358,48 @@ class Adapter(ABC):
 
     def image_file(self, relative: str, *, under: Path | None = None) -> Path:
         """A record's image path, resolved under ``under`` (default: the image folder) and
-        confined to :attr:`roots`; :class:`UnsafePathError` if it leads elsewhere."""
+        confined to :attr:`roots`; :class:`UnsafePathError` if it leads elsewhere. A path
+        in an official archive's folder (``train2014/...``) is looked up where unzipping
+        the archive puts it when the documented place has no such folder
+        (:meth:`folder_base`)."""
         base = self.image_root if under is None else under
+        first = relative.split("/", 1)[0]
+        if first in ARCHIVE_FOLDERS:
+            base = self.folder_base(first, base)
         return confine(base, relative, self._real_roots, roots_resolved=True)
+
+    def folder_base(self, name: str, documented: Path) -> Path:
+        """Where the archive folder ``name`` is: under ``documented`` (the README's place),
+        else at the source folder, else at the sources root (where an official archive
+        unpacks when unzipped there: ``visdial/VisualDialog_val2018/``, ``train2014/``);
+        ``documented`` when it is nowhere. One stat per folder per adapter."""
+        key = (name, documented)
+        cache = self.__dict__.setdefault("_folder_bases", {})
+        if key not in cache:
+            candidates = (documented, self.root, self.sources_root)
+            cache[key] = next((c for c in candidates if (c / name).is_dir()), documented)
+        return cache[key]
+
+    def documented_bases(self) -> tuple[Path, ...]:
+        """The folders this adapter's archive folders are documented under (the image
+        folder; VisDial adds its own-images folder)."""
+        return (self.image_root,)
+
+    def archive_folders(self) -> list[tuple[str, str]]:
+        """(documented, used) of every archive folder found, relative to the sources root:
+        what the manifest lists (``image_folders``), so a build says which it read."""
+        found = []
+        for base in self.documented_bases():
+            for name in sorted(ARCHIVE_FOLDERS):
+                used = self.folder_base(name, base) / name
+                if used.is_dir():
+                    found.append(
+                        (
+                            _relative(self.sources_root, base / name),
+                            _relative(self.sources_root, used),
+                        )
+                    )
+        return found
 
     def _require_root(self) -> None:
         if not self.root.is_dir():
@@ -345,8 +409,12 @@ class Adapter(ABC):
             )
 
     def _require_image_root(self) -> None:
-        """A missing image folder is a set-up mistake, not bad records: fail before reading."""
-        if not self.image_root.is_dir():
+        """A missing image folder is a set-up mistake, not bad records: fail before reading.
+        An archive folder unpacked at the source folder or the sources root stands in."""
+        moved = any(
+            self.folder_base(name, self.image_root) != self.image_root for name in ARCHIVE_FOLDERS
+        )
+        if not self.image_root.is_dir() and not moved:
             raise SourceNotFoundError(
                 f"source {self.source!r}: image folder not found: {self.image_root} "
                 f"(recipe 'images' under --sources {self.sources_root})"
@@ -362,6 +430,12 @@ class Adapter(ABC):
                 f"source {self.source!r}: {self.root} mixes layouts ({', '.join(layouts)}) of "
                 "the same records; point the recipe at a folder holding one of them"
             )
+
+    def saved_dataset(self) -> list[tuple[str, Path]]:
+        """(split name, Arrow file) of a ``datasets.save_to_disk`` folder at the source
+        folder (TiO's cache layout: ``dataset_dict.json`` + one folder per split with
+        ``state.json`` and its Arrow files), read like the hub's parquet copy."""
+        return saved_dataset_files(self.root)
 
     def rel(self, path: Path) -> str:
         return path.relative_to(self.sources_root).as_posix()
@@ -502,8 +576,10 @@ class Adapter(ABC):
     def parquet_rows(
         self, f: InputFile, ctx: ReadContext, *, columns: list[str] | None = None, batch_size: int
     ) -> Iterator[ParquetRow | Reject]:
-        """The rows of a parquet file, an unreadable one already as its reject."""
-        rows = iter_parquet_rows(
+        """The rows of a parquet file (or of an Arrow file of a ``save_to_disk`` folder),
+        an unreadable one already as its reject."""
+        reader = iter_arrow_rows if f.path.suffix == ".arrow" else iter_parquet_rows
+        rows = reader(
             f.path,
             columns=columns,
             batch_size=batch_size,

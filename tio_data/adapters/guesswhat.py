@@ -87,6 +87,9 @@ class GuessWhatAdapter(Adapter):
             m = _PARQUET_RE.match(path.name)
             if m:
                 files.append(InputFile(SPLIT_ALIASES[m.group(1)], path, self.rel(path), "hub"))
+        for split, path in self.saved_dataset():  # the hub copy as save_to_disk wrote it
+            if split in SPLIT_ALIASES:
+                files.append(InputFile(SPLIT_ALIASES[split], path, self.rel(path), "hub"))
         if not files:
             raise SourceNotFoundError(
                 f"source {self.source!r}: no GuessWhat?! files in {self.root} (expected "

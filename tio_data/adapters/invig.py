@@ -51,7 +51,7 @@ from tio_data.core.boxes import BoxError, pixel_xyxy, unlabelled_box_to_pixel
 from tio_data.core.image_ids import global_image_id
 from tio_data.core.images import ImageInfo, store_embedded
 from tio_data.core.schema import GroundingGame, Provenance, Reject
-from tio_data.io.readers import ParquetRow, Retraction, parquet_columns
+from tio_data.io.readers import ParquetRow, Retraction, arrow_columns, parquet_columns
 from tio_data.io.safe_io import NotRegularFileError
 
 _SPLIT_RE = re.compile(r"(train|validation|valid|val|test)")
@@ -79,6 +79,10 @@ class InvigAdapter(Adapter):
         for path in candidates:
             layout = _hub_layout(path)
             files.append(InputFile(_split_of(path), path, self.rel(path), layout))
+        for split, path in self.saved_dataset():  # the hub copy as save_to_disk wrote it
+            if split in SPLIT_ALIASES:
+                layout = _hub_layout(path)
+                files.append(InputFile(SPLIT_ALIASES[split], path, self.rel(path), layout))
         for path in sorted(self.root.glob("*.jsonl")) + sorted(self.root.glob("*.jsonl.gz")):
             files += json_lines_parts(
                 _split_of(path), path, self.rel(path), "raw", part_mib=self.options["part_mib"]
@@ -378,7 +382,8 @@ class InvigAdapter(Adapter):
 
 def _hub_layout(path: Path) -> str:
     try:
-        columns = set(parquet_columns(path))
+        read = arrow_columns if path.suffix == ".arrow" else parquet_columns
+        columns = set(read(path))
     except (pa.ArrowException, NotRegularFileError, OSError):
         return UNREADABLE  # truncated/corrupt: read() yields its file_unreadable reject
     if {"ref_list", "image_info"} <= columns:

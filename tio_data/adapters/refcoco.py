@@ -499,6 +499,11 @@ class RefCocoAdapter(Adapter):
         }
         parquet = sorted(self.root.glob("*.parquet")) + sorted(self.root.glob("data/*.parquet"))
         hub = [InputFile(_hub_split(p), p, self.rel(p), HUB) for p in parquet]
+        hub += [  # the hub copy as save_to_disk wrote it: the split is its folder's name
+            InputFile(REF_SPLITS[split], p, self.rel(p), HUB)
+            for split, p in self.saved_dataset()
+            if split in REF_SPLITS
+        ]
         if not refs and not hub:
             raise SourceNotFoundError(
                 f"source {self.source!r}: no RefCOCO files in {self.root} (expected refs(unc).p, "

@@ -132,6 +132,9 @@ class VisDialAdapter(Adapter):
         # part_mib: a scan task per this many MiB of a document (each parses it whole)
         return {"own_images": "images", "part_mib": 64}
 
+    def documented_bases(self) -> tuple[Path, ...]:
+        return (self.image_root, self.own_image_root)
+
     @property
     def own_image_root(self) -> Path:
         own = self.options["own_images"]
@@ -160,11 +163,13 @@ class VisDialAdapter(Adapter):
             )
         if any(f.split == "train" for f in files):
             self._require_image_root()
-        if any(f.split != "train" for f in files) and not self.own_image_root.is_dir():
+        own = [self.folder_base(n, self.own_image_root) / n for n in _OWN_IMAGE_FOLDERS.values()]
+        if any(f.split != "train" for f in files) and not any(p.is_dir() for p in own):
             raise SourceNotFoundError(
                 f"source {self.source!r}: folder of VisDial's own val/test images not found: "
                 f"{self.own_image_root} (option own_images, relative to {self.root}; it "
-                "holds VisualDialog_val2018/ and VisualDialog_test2018/)"
+                "holds VisualDialog_val2018/ and VisualDialog_test2018/; unzipped at "
+                f"{self.root} they are read there as well)"
             )
         return files
 

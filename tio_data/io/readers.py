@@ -35,7 +35,12 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from tio_data.io.safe_io import NotRegularFileError, open_regular, regular_file_problem
+from tio_data.io.safe_io import (
+    NotRegularFileError,
+    open_regular,
+    read_regular,
+    regular_file_problem,
+)
 
 __all__ = [
     "DEFAULT_MAX_RECORD_BYTES",
@@ -823,3 +828,97 @@ def _row_group_rows(
             f"{type(exc).__name__}: {exc}"
         )
         yield BadItem("file_unreadable", detail, row=row)
+
+
+# --- datasets.save_to_disk folders ----------------------------------------------------------
+
+_STATE_MAX_BYTES = 1 << 20
+
+
+def saved_dataset_files(folder: Path) -> list[tuple[str, Path]]:
+    """(split, Arrow file) of a folder written by ``datasets``' ``save_to_disk`` (TiO's
+    cache layout, read with ``load_from_disk``): a ``DatasetDict`` (``dataset_dict.json``
+    naming the splits, one subfolder each) or one ``Dataset`` (``state.json`` at the top,
+    its split in ``_split``). Each split's ``state.json`` lists its Arrow files in order.
+    Empty when the folder is neither."""
+    dict_file = folder / "dataset_dict.json"
+    if dict_file.is_file():
+        splits = _small_json(dict_file).get("splits", [])
+        return [
+            (str(split), path)
+            for split in splits
+            if isinstance(split, str) and "/" not in split and split not in (".", "..")
+            for path in _state_files(folder / split)
+        ]
+    if (folder / "state.json").is_file():
+        split = _small_json(folder / "state.json").get("_split") or "train"
+        return [(str(split), path) for path in _state_files(folder)]
+    return []
+
+
+def _small_json(path: Path) -> dict[str, Any]:
+    try:
+        value = json.loads(read_regular(path, max_bytes=_STATE_MAX_BYTES))
+    except (OSError, ValueError):
+        return {}
+    return value if isinstance(value, dict) else {}
+
+
+def _state_files(split_dir: Path) -> list[Path]:
+    files = _small_json(split_dir / "state.json").get("_data_files", [])
+    names = [f.get("filename") for f in files if isinstance(f, dict)]
+    return [split_dir / n for n in names if isinstance(n, str) and "/" not in n]
+
+
+def _arrow_reader(source: pa.NativeFile) -> Any:
+    """``save_to_disk`` writes the Arrow IPC stream format; the file format is read too."""
+    try:
+        return pa.ipc.open_stream(source)
+    except pa.ArrowInvalid:
+        source.seek(0)
+        file_reader = pa.ipc.open_file(source)
+        return (file_reader.get_batch(i) for i in range(file_reader.num_record_batches))
+
+
+def arrow_columns(path: Path) -> list[str]:
+    """The top-level column names of an Arrow file (see :func:`parquet_columns`)."""
+    with open_regular(path) as fh:
+        proc = f"/proc/self/fd/{fh.fileno()}"
+        source = pa.OSFile(proc) if os.path.exists(proc) else pa.BufferReader(fh.read())
+        reader = _arrow_reader(source)
+        if hasattr(reader, "schema"):
+            return list(reader.schema.names)
+        first = next(iter(reader), None)
+        return [] if first is None else list(first.schema.names)
+
+
+def iter_arrow_rows(
+    path: Path,
+    columns: list[str] | None = None,
+    batch_size: int = 256,
+    *,
+    max_row_bytes: int = DEFAULT_MAX_RECORD_BYTES,
+) -> Iterator[ParquetRow | BadItem]:
+    """Rows of an Arrow file of a ``save_to_disk`` folder, as :func:`iter_parquet_rows`
+    gives a parquet file's (the same items, limits and reasons); a file that cannot be
+    read to its end is ``file_unreadable`` at the first row not read."""
+    try:
+        fh = open_regular(path)
+    except OSError as exc:
+        yield BadItem("file_unreadable", _open_failure(path, exc), row=0)
+        return
+    row = 0
+    with fh:
+        try:
+            proc = f"/proc/self/fd/{fh.fileno()}"
+            source = pa.OSFile(proc) if os.path.exists(proc) else pa.BufferReader(fh.read())
+            for batch in _arrow_reader(source):
+                if columns is not None:
+                    batch = batch.select(columns)
+                for start in range(0, batch.num_rows, batch_size):
+                    part = batch.slice(start, batch_size)
+                    yield from _batch_rows(part, row, max_row_bytes)
+                    row += part.num_rows
+        except (pa.ArrowException, OSError, KeyError) as exc:
+            detail = f"arrow file cannot be read from row {row}: {type(exc).__name__}: {exc}"
+            yield BadItem("file_unreadable", detail, row=row)

@@ -42,6 +42,16 @@ class InputInfo(_M):
     )
 
 
+class ImageFolderInfo(_M):
+    """An official archive's image folder a source's records are read from: where the
+    README puts it and where the build found it (the same, or where unzipping the archive
+    put it: ``visdial/VisualDialog_val2018`` for ``visdial/images/VisualDialog_val2018``)."""
+
+    source: str
+    documented: str = Field(description="relative to the sources root")
+    used: str = Field(description="relative to the sources root")
+
+
 class SourceRecords(_M):
     """Every record read is exactly one of: used, not drawn, excluded, rejected."""
 
@@ -193,6 +203,10 @@ class Manifest(_M):
     recipe: RecipeInfo
     seed: int
     inputs: list[InputInfo]
+    image_folders: list[ImageFolderInfo] = Field(
+        default_factory=list,
+        description="the official archives' image folders read, documented and used place",
+    )
     sources: dict[str, SourceRecords]
     exclusion: Exclusion
     mixing: list[MixingEntry]

@@ -266,6 +266,11 @@ def finalize(ctx: BuildContext) -> dict[str, Any]:
         },
         "seed": ctx.recipe.seed,
         "inputs": inputs,
+        "image_folders": [
+            {"source": source, "documented": documented, "used": used}
+            for source in sorted(ctx.recipe.sources)
+            for documented, used in ctx.adapter(source).archive_folders()
+        ],
         "sources": records,
         "exclusion": {
             **plan.exclusion.model_dump(mode="json"),
