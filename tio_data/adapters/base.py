@@ -69,6 +69,7 @@ ARCHIVE_FOLDERS = frozenset(
 """The top folders of the official image archives: an adapter finds each under its
 documented place, or at the source folder or the sources root where unzipping puts it
 (:meth:`Adapter.folder_base`)."""
+VISDIAL_FOLDERS = frozenset({"VisualDialog_val2018", "VisualDialog_test2018"})
 
 
 def _relative(root: Path, path: Path) -> str:
@@ -380,25 +381,22 @@ class Adapter(ABC):
             cache[key] = next((c for c in candidates if (c / name).is_dir()), documented)
         return cache[key]
 
-    def documented_bases(self) -> tuple[Path, ...]:
-        """The folders this adapter's archive folders are documented under (the image
-        folder; VisDial adds its own-images folder)."""
-        return (self.image_root,)
+    def documented_bases(self) -> tuple[tuple[Path, frozenset[str]], ...]:
+        """The folders this adapter's archive folders are documented under, each with the
+        archive folders it holds: the image folder, COCO's and OpenImages' (VisDial adds
+        its own-images folder)."""
+        return ((self.image_root, ARCHIVE_FOLDERS - VISDIAL_FOLDERS),)
 
     def archive_folders(self) -> list[tuple[str, str]]:
         """(documented, used) of every archive folder found, relative to the sources root:
         what the manifest lists (``image_folders``), so a build says which it read."""
         found = []
-        for base in self.documented_bases():
-            for name in sorted(ARCHIVE_FOLDERS):
+        for base, names in self.documented_bases():
+            for name in sorted(names):
                 used = self.folder_base(name, base) / name
                 if used.is_dir():
-                    found.append(
-                        (
-                            _relative(self.sources_root, base / name),
-                            _relative(self.sources_root, used),
-                        )
-                    )
+                    root = self.sources_root
+                    found.append((_relative(root, base / name), _relative(root, used)))
         return found
 
     def _require_root(self) -> None:

@@ -71,6 +71,7 @@ from typing import Any
 from tio_data.adapters import register
 from tio_data.adapters.base import (
     SPLIT_ALIASES,
+    VISDIAL_FOLDERS,
     Adapter,
     ImagePeek,
     InputFile,
@@ -132,8 +133,9 @@ class VisDialAdapter(Adapter):
         # part_mib: a scan task per this many MiB of a document (each parses it whole)
         return {"own_images": "images", "part_mib": 64}
 
-    def documented_bases(self) -> tuple[Path, ...]:
-        return (self.image_root, self.own_image_root)
+    def documented_bases(self) -> tuple[tuple[Path, frozenset[str]], ...]:
+        coco = frozenset(_COCO_FOLDERS)
+        return ((self.image_root, coco), (self.own_image_root, VISDIAL_FOLDERS))
 
     @property
     def own_image_root(self) -> Path:
