@@ -36,6 +36,13 @@ schema_app = typer.Typer(
     no_args_is_help=True,
 )
 app.add_typer(schema_app, name="schema")
+sources_app = typer.Typer(
+    help="Getting the sources: what a recipe needs (list), whether a tree is complete and "
+    "laid out as the adapters read it (check).\n\n"
+    "Example: tio-data sources check --recipe full --sources /data",
+    no_args_is_help=True,
+)
+app.add_typer(sources_app, name="sources")
 # Piped or captured output gets a wide console: 80 columns would fold task names.
 console = Console(width=None if sys.stdout.isatty() else 160)
 err_console = Console(stderr=True, soft_wrap=True)
@@ -100,7 +107,6 @@ StrictLeakageOption = Annotated[
 def _unknown_images_policy(strict: bool | None) -> Literal["error", "warn"] | None:
     """The recipe override of ``--strict-leakage`` / ``--allow-unknown-evaluation-images``."""
     return None if strict is None else "error" if strict else "warn"
-
 
 
 def default_workers() -> int:
@@ -851,6 +857,171 @@ def export_command(
         f"{m['samples']} samples in {len(m['shards'])} shards → {dest}: {b['boxes']} boxes in "
         f"{m['box_format']['name']} ({b['from_target_box']} from the exact target box, "
         f"{b['from_tokens']} decoded from TiO's tokens)",
+        highlight=False,
+    )
+
+
+# ---------------------------------------------------------------- tio-data sources ...
+# `sources fetch` (tio_data/sources/transfer/) is a @sources_app.command("fetch") here too.
+
+CatalogOption = Annotated[
+    Path | None,
+    typer.Option(
+        "--catalog",
+        help="A catalog file (YAML, schemas/catalog.schema.json) merged onto the bundled one "
+        "by id: mirrors, internal caches, moved hosts, pinned revisions.",
+    ),
+]
+
+
+def _catalog(path: Path | None) -> Any:
+    from tio_data.sources.catalog import load_catalog
+
+    return _run(lambda: load_catalog(path))
+
+
+@sources_app.command("list")
+def sources_list(
+    recipe: Annotated[
+        Path | None,
+        typer.Option(
+            help="Recipe YAML or a bundled recipe's name; default: every source of the catalog.",
+            callback=lambda v: None if v is None else _recipe_path(v),
+        ),
+    ] = None,
+    catalog: CatalogOption = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the listing as JSON.")] = False,
+) -> None:
+    """What a recipe needs, per source: files, where each is published, sizes, the total
+    download and the disk after extraction, licences, and which parts need a manual step.
+
+    Example: tio-data sources list --recipe full
+    """
+    from tio_data.config.recipe import load_recipe
+    from tio_data.sources.listing import human_bytes, list_sources
+
+    cat = _catalog(catalog)
+    loaded = None if recipe is None else _run(lambda: load_recipe(recipe))
+    listing = list_sources(cat, loaded)
+    if as_json:
+        typer.echo(listing.model_dump_json(indent=2))
+        return
+    table = Table(title=f"sources of {listing.recipe or 'the catalog'}", show_lines=True)
+    for column in ("source", "layout", "files (where they go: size, from)", "licence"):
+        table.add_column(column)
+    for src in listing.sources:
+        lines = [
+            f"{f.path}: {human_bytes(f.bytes or f.approx_bytes)}"
+            f"{' (manual)' if f.manual else ''}, {f.origin}"
+            for f in src.files
+        ]
+        if src.images:
+            lines.append("images: " + ", ".join(src.images))
+        table.add_row(
+            plain(src.source),
+            plain(src.layout or "?"),
+            plain("\n".join(lines) or (src.notes or "")),
+            plain(src.licence or "?"),
+        )
+    console.print(table)
+    for image in listing.images:
+        console.print(
+            f"images {plain(image.id)} -> {plain(', '.join(image.provides))}: "
+            f"{human_bytes(image.bytes or image.approx_bytes)}, {plain(image.origin)}",
+            highlight=False,
+        )
+    console.print(
+        f"download {human_bytes(listing.download_bytes)}, disk after extraction "
+        f"{human_bytes(listing.disk_bytes)} (peak {human_bytes(listing.peak_disk_bytes)} "
+        f"while extracting); size unknown: {plain(', '.join(listing.unknown_sizes) or 'none')}",
+        highlight=False,
+    )
+    for step in listing.manual_steps:
+        console.print(f"[yellow]manual:[/] {plain(step)}", highlight=False)
+
+
+@sources_app.command("check")
+def sources_check(
+    recipe: RecipeOption,
+    sources: SourcesOption,
+    catalog: CatalogOption = None,
+    as_json: Annotated[
+        bool,
+        typer.Option(
+            "--json", help="Print the report as JSON (schemas/sources_check.schema.json)."
+        ),
+    ] = False,
+    deep: Annotated[
+        bool,
+        typer.Option(
+            help="Hash every file (against the catalog and sources.lock.json) and read every "
+            "record, checking every referenced image exists (minutes on a full tree)."
+        ),
+    ] = False,
+    strict: Annotated[
+        bool,
+        typer.Option(
+            help="A file that differs from the published one (size, sha256) or from the lock "
+            "is an error, not a warning."
+        ),
+    ] = False,
+) -> None:
+    """Whether a sources tree is complete and laid out as the recipe's adapters read it:
+    per source the layout found, each file present and whole, sizes against the catalog,
+    the lock, a sample of records and their images; every problem with its fix. Exit 0
+    when a build can run, 1 with the list of what is missing or unreadable.
+
+    Example: tio-data sources check --recipe full --sources /data --deep
+    """
+    from tio_data.config.recipe import load_recipe
+    from tio_data.sources.check import check_sources
+
+    cat = _catalog(catalog)
+    loaded = _run(lambda: load_recipe(recipe))
+    report = _run(
+        lambda: check_sources(
+            loaded, sources, cat, deep=deep, strict=strict, recipe_name=str(recipe)
+        )
+    )
+    if as_json:
+        typer.echo(report.model_dump_json(indent=2))
+    else:
+        print_sources_check(report)
+    if not report.ok:
+        raise typer.Exit(1)
+
+
+_MARK = {"error": "[red]✗[/]", "warning": "[yellow]![/]", "info": "[blue]·[/]"}
+
+
+def _print_finding(f: Any, indent: str) -> None:
+    where = f"{plain(f.path)}: " if f.path and not f.problem.startswith(f"found {f.path}") else ""
+    console.print(f"{indent}{_MARK[f.level]} {where}{plain(f.problem)}", highlight=False)
+    if f.fix:
+        console.print(f"{indent}    fix: {plain(f.fix)}", highlight=False)
+
+
+def print_sources_check(report: Any) -> None:
+    for src in report.sources:
+        mark = "[green]✓[/]" if src.ok else "[red]✗[/]"
+        sample = (
+            f"images {src.images_found}/{src.images_sampled} of "
+            f"{'all' if report.deep else 'a sample of'} {src.records_sampled} records"
+        )
+        layout = ", ".join(src.layouts) or "none found"
+        console.print(
+            f"{mark} {plain(src.source)} ({plain(src.folder)}): layout {plain(layout)}, "
+            f"{len(src.files)} files, {sample}",
+            highlight=False,
+        )
+        for f in src.findings:
+            _print_finding(f, "    ")
+    for f in report.findings:
+        _print_finding(f, "")
+    verdict = "[green]a build can run[/]" if report.ok else "[bold red]a build cannot run[/]"
+    console.print(
+        f"{verdict}: {report.errors} error(s), {report.warnings} warning(s) in "
+        f"{plain(report.sources_root)}",
         highlight=False,
     )
 

@@ -573,11 +573,22 @@ class _Checker:
                     problem=f"{missing} of {images} images of the "
                     f"{'records' if self.deep else 'sampled records'} are missing or unreadable "
                     f"(image folder {self.rel(adapter.image_root)}/)",
-                    fix="get the image archives the catalog lists for this source "
-                    "(tio-data sources list) and extract them there",
+                    fix=self._image_fix(adapter),
                 )
             )
         return records, images, found, rejected
+
+    def _image_fix(self, adapter: Adapter) -> str:
+        """The tree problems under the image folder (what explains missing images), else
+        where the images are published."""
+        folder = self.rel(adapter.image_root)
+        known = [p for p, _ in self.tree if p is not None and p.startswith(folder + "/")]
+        if known:
+            return f"see the problems of {', '.join(sorted(set(known)))} below"
+        return (
+            "get the image archives the catalog lists for this source (tio-data sources "
+            f"list) and extract them under {folder}/"
+        )
 
 
 def _size(path: Path) -> int:
