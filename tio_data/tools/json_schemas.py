@@ -20,6 +20,10 @@ from tio_data.core.schema import (
 from tio_data.outputs.export_manifest import ExportManifest
 from tio_data.outputs.manifest import Manifest
 from tio_data.outputs.plan_report import PlanReport
+from tio_data.sources.catalog import Catalog
+from tio_data.sources.check_report import CheckReport
+from tio_data.sources.listing import SourcesListing
+from tio_data.sources.lock import SourcesLock
 
 # "record" is the union of every record kind, discriminated by ``kind``.
 EXPORTED: dict[str, TypeAdapter[Any]] = {
@@ -35,6 +39,12 @@ EXPORTED: dict[str, TypeAdapter[Any]] = {
     "exported_sample": TypeAdapter(ExportedSample),
     "exported_image_group": TypeAdapter(ExportedImageGroup),
     "export_manifest": TypeAdapter(ExportManifest),
+    # tio-data sources: the catalog (and a --catalog file), DIR/sources.lock.json, and the
+    # --json of sources check and sources list
+    "catalog": TypeAdapter(Catalog),
+    "sources_lock": TypeAdapter(SourcesLock),
+    "sources_check": TypeAdapter(CheckReport),
+    "sources_list": TypeAdapter(SourcesListing),
 }
 
 
