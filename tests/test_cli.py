@@ -40,6 +40,9 @@ HELP_COMMANDS = [
     ["export"],
     ["fiftyone"],
     ["inspect"],
+    ["sources"],
+    ["sources", "list"],
+    ["sources", "check"],
 ]
 
 

@@ -166,7 +166,8 @@ class VisDialAdapter(Adapter):
         if any(f.split == "train" for f in files):
             self._require_image_root()
         own = [self.folder_base(n, self.own_image_root) / n for n in _OWN_IMAGE_FOLDERS.values()]
-        if any(f.split != "train" for f in files) and not any(p.is_dir() for p in own):
+        found = self.own_image_root.is_dir() or any(p.is_dir() for p in own)
+        if any(f.split != "train" for f in files) and not found:
             raise SourceNotFoundError(
                 f"source {self.source!r}: folder of VisDial's own val/test images not found: "
                 f"{self.own_image_root} (option own_images, relative to {self.root}; it "
