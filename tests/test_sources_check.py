@@ -218,3 +218,24 @@ def test_format_problems_from_the_bytes(
     path.write_bytes(data)
     found = format_problem(path, deep=False)
     assert found is not None and problem in found
+
+
+def test_write_lock_records_the_checked_files_and_a_later_check_sees_a_change(
+    demo_sources: Path, tmp_path: Path
+) -> None:
+    root = _copy(demo_sources, tmp_path / "record")
+    runner = CliRunner()
+    args = ["sources", "check", "--recipe", "ivg", "--sources", str(root)]
+    first = runner.invoke(app, [*args, "--write-lock"])
+    assert first.exit_code == 0, first.output
+    lock = lockfile.load(root)
+    paths = [e.path for e in lock.files]
+    assert "guesswhat/guesswhat.train.jsonl.gz" in paths
+    assert all(e.origin == "local" and len(e.sha256) == 64 for e in lock.files)
+    again = runner.invoke(app, [*args, "--write-lock"])
+    assert again.exit_code == 0 and lockfile.load(root) == lock  # unchanged: kept as it was
+    path = root / "guesswhat" / "guesswhat.valid.jsonl.gz"
+    path.write_bytes(path.read_bytes() + b"\0")
+    changed = runner.invoke(app, [*args, "--strict"])
+    assert changed.exit_code == 1
+    assert "changed since sources.lock.json" in changed.output

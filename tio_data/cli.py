@@ -965,6 +965,13 @@ def sources_check(
             "is an error, not a warning."
         ),
     ] = False,
+    write_lock: Annotated[
+        bool,
+        typer.Option(
+            help="Record every file checked whole in SOURCES/sources.lock.json (hashing it), "
+            "so that a later check sees any change."
+        ),
+    ] = False,
 ) -> None:
     """Whether a sources tree is complete and laid out as the recipe's adapters read it:
     per source the layout found, each file present and whole, sizes against the catalog,
@@ -980,7 +987,13 @@ def sources_check(
     loaded = _run(lambda: load_recipe(recipe))
     report = _run(
         lambda: check_sources(
-            loaded, sources, cat, deep=deep, strict=strict, recipe_name=str(recipe)
+            loaded,
+            sources,
+            cat,
+            deep=deep,
+            strict=strict,
+            recipe_name=str(recipe),
+            record_lock=write_lock,
         )
     )
     if as_json:

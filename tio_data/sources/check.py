@@ -591,6 +591,24 @@ class _Checker:
         )
 
 
+def _record(checker: _Checker, findings: list[Finding]) -> None:
+    """Every checked file without an error of its own into the lock (origin ``local``,
+    or the one already recorded when the file is unchanged)."""
+    bad = {f.path for f in findings if f.level == "error"}
+    lock = checker.lock
+    for path, check in sorted(checker.seen_files.items()):
+        if check.bytes is None or check.path in bad or not path.is_relative_to(checker.root):
+            continue
+        old = lock.get(check.path)
+        if old is not None and lockfile.changed(checker.root, old) is None:
+            continue
+        entry = lockfile.entry_for(
+            checker.root, check.path, "local", sha256=checker.hashed.get(path), entry=check.entry
+        )
+        lock = lock.record(entry)
+    lockfile.save(checker.root, lock)
+
+
 def _size(path: Path) -> int:
     try:
         return path.stat().st_size
@@ -622,8 +640,12 @@ def check_sources(
     deep: bool = False,
     strict: bool = False,
     recipe_name: str | None = None,
+    record_lock: bool = False,
 ) -> CheckReport:
-    """Check the tree ``sources_dir`` for ``recipe`` (see the module docstring)."""
+    """Check the tree ``sources_dir`` for ``recipe`` (see the module docstring).
+    ``record_lock``: afterwards, record every file checked whole (present and readable)
+    in ``sources.lock.json`` (hashing those not hashed yet), so that a later check sees
+    any change; files already locked and unchanged keep their entry (and origin)."""
     root = Path(sources_dir)
     top: list[Finding] = []
     if not root.is_dir():
@@ -662,6 +684,8 @@ def check_sources(
         )
     every = top + [f for r in results for f in r.findings]
     errors = sum(f.level == "error" for f in every)
+    if record_lock:
+        _record(checker, every)
     return CheckReport(
         recipe=recipe_name or recipe.name,
         sources_root=str(root),
