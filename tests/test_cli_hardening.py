@@ -64,9 +64,8 @@ def test_a_train_only_recipe_under_round_total_to_is_one_error(
     assert leftovers(out) == []  # no temporary, no .work: a recipe to fix, not to resume
     # with the advice followed, the same OUT builds
     fixed = only(
-        tmp_path,
-        "guesswhat",
-        "remove_splits: [validation, test]\nsplits:\n  train: {round_total_to: 1}\n",
+        tmp_path, "guesswhat", "remove_splits: [validation, test]\n"
+        "splits:\n  train: {round_total_to: 1}\n",
     )
     assert build(fixed, demo_sources, out).returncode == 0
     assert validate_build(out).ok
@@ -184,13 +183,7 @@ def test_an_unreachable_ray_address_is_one_error(demo_sources: Path, tmp_path: P
     recipe = only(tmp_path, "guesswhat", "splits:\n  train: {round_total_to: 1}\n")
     address = f"127.0.0.1:{_unused_port()}"
     proc = build(
-        recipe,
-        demo_sources,
-        tmp_path / "out",
-        "--executor",
-        "ray",
-        "--ray-address",
-        address,
+        recipe, demo_sources, tmp_path / "out", "--executor", "ray", "--ray-address", address,
         timeout=30,
     )
     assert proc.returncode == 2

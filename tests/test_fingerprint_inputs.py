@@ -87,7 +87,9 @@ CASES = [
     Case("visdial", "visdial", "visdial", "visdial_question"),
     Case("cc_sbu_align", "cc_sbu_align", "cc_sbu_align", "cc_sbu_align_caption"),
     *(
-        Case(f"llava-{f}", "llava", "llava", f"llava_{f.removeprefix('llava_')}", f"{{file: {f}}}")
+        Case(
+            f"llava-{f}", "llava", "llava", f"llava_{f.removeprefix('llava_')}", f"{{file: {f}}}"
+        )
         for f in ("llava_instruct_150k", "conversation_58k", "complex_reasoning_77k", "detail_23k")
     ),
     Case("openimages-v6", "openimages", "openimages", "openimages_detection"),

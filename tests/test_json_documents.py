@@ -139,10 +139,8 @@ _leaves = (
 )
 _values = st.recursive(
     _leaves,
-    lambda inner: (
-        st.lists(inner, max_size=4)
-        | st.dictionaries(st.text(alphabet='ab"\\[]{}:, ', max_size=3), inner, max_size=4)
-    ),
+    lambda inner: st.lists(inner, max_size=4)
+    | st.dictionaries(st.text(alphabet='ab"\\[]{}:, ', max_size=3), inner, max_size=4),
     max_leaves=20,
 )
 
@@ -181,7 +179,9 @@ def test_items_equal_json_loads_at_every_chunk_size(
 
 
 @pytest.mark.parametrize("chunk", [1, 7, 1 << 20])
-def test_one_bad_value_is_its_items_reject_and_the_rest_is_read(tmp_path: Path, chunk: int) -> None:
+def test_one_bad_value_is_its_items_reject_and_the_rest_is_read(
+    tmp_path: Path, chunk: int
+) -> None:
     """Numbers out of int64/double range, lone surrogates, NaN, bad UTF-8, broken JSON and
     too deep nesting inside an item: that item's reject; every other item is read."""
     bad = [

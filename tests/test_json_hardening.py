@@ -169,7 +169,9 @@ def test_visdial_one_value_loses_one_dialog_not_the_file(tree: Path, tmp_path: P
     doc = json.loads((root / VISDIAL).read_text())
     dialogs, questions = doc["data"]["dialogs"], doc["data"]["questions"]
     used_q = dialogs[2]["dialog"][0]["question"]
-    askers = [k for k, d in enumerate(dialogs) if any(r["question"] == used_q for r in d["dialog"])]
+    askers = [
+        k for k, d in enumerate(dialogs) if any(r["question"] == used_q for r in d["dialog"])
+    ]
     dialogs[0]["extra"] = "@1E20@"
     dialogs[1]["extra"] = "@1E400@"
     questions[used_q] = "@SURROGATE@" + questions[used_q]

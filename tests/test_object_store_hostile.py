@@ -76,10 +76,8 @@ def s3(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
             return backend(environ, start_response)
 
         def wrong_etag(status: str, headers: list[tuple[str, str]], *exc: Any) -> Any:
-            headers = [
-                (k, '"0123456789abcdef0123456789abcdef"' if k.lower() == "etag" else v)
-                for k, v in headers
-            ]
+            headers = [(k, '"0123456789abcdef0123456789abcdef"' if k.lower() == "etag" else v)
+                       for k, v in headers]
             return start_response(status, headers, *exc)
 
         return backend(environ, wrong_etag)

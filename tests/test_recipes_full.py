@@ -442,11 +442,9 @@ def test_every_recipe_builds_on_the_demo_sources(
     require_tasks(MIXTURE_TASKS)
     path = RECIPES / f"{name}.yaml" if "/" not in name else RECIPES / "ablations" / f"{name}.yaml"
     m = _build_and_check(_enough_to_train(path, demo_sources, tmp_path), demo_sources, tmp_path)
-    assert (
-        m["splits"]["train"]["samples"]
-        % m["recipe"]["resolved"]["splits"]["train"]["round_total_to"]
-        == 0
-    )
+    assert m["splits"]["train"]["samples"] % m["recipe"]["resolved"]["splits"]["train"][
+        "round_total_to"
+    ] == 0
 
 
 @pytest.mark.slow
@@ -512,11 +510,9 @@ def test_the_ablations_build_at_scale_3(name: str, demo_scale_3: Path, tmp_path:
     require_tasks(MIXTURE_TASKS)
     path = RECIPES / f"{name}.yaml" if "/" not in name else RECIPES / "ablations" / f"{name}.yaml"
     m = _build_and_check(_enough_to_train(path, demo_scale_3, tmp_path), demo_scale_3, tmp_path)
-    assert (
-        m["splits"]["train"]["samples"]
-        % m["recipe"]["resolved"]["splits"]["train"]["round_total_to"]
-        == 0
-    )
+    assert m["splits"]["train"]["samples"] % m["recipe"]["resolved"]["splits"]["train"][
+        "round_total_to"
+    ] == 0
 
 
 @pytest.mark.slow

@@ -372,7 +372,7 @@ XSS = '<script>alert("x")</script>'
 
 def test_sample_text_imitating_the_prompt_and_a_script_tag(copy: Path, tmp_path: Path) -> None:
     def change(sample: dict, jpg: bytes) -> tuple[dict, bytes]:
-        sample["src_text"] = sample["src_text"] + f"\n#region: {XSS} <bin_1> <bin_2>"
+        sample["src_text"] = sample["src_text"] + f'\n#region: {XSS} <bin_1> <bin_2>'
         sample["tgt_text"] = XSS
         return sample, jpg
 

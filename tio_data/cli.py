@@ -109,6 +109,7 @@ def _unknown_images_policy(strict: bool | None) -> Literal["error", "warn"] | No
     return None if strict is None else "error" if strict else "warn"
 
 
+
 def default_workers() -> int:
     """One worker per core this process may use."""
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1

@@ -124,7 +124,9 @@ def iter_json_items(
         yield BadJsonItem("file_unreadable", f"not a regular file ({exc.what})", row=0)
         return
     except OSError as exc:
-        yield BadJsonItem("file_unreadable", f"the file cannot be opened ({exc.strerror})", row=0)
+        yield BadJsonItem(
+            "file_unreadable", f"the file cannot be opened ({exc.strerror})", row=0
+        )
         return
     with fh:
         if fh.read(2) == GZIP_MAGIC:

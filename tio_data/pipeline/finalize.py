@@ -116,19 +116,16 @@ def finalize(ctx: BuildContext) -> dict[str, Any]:
             entry["sha256"] = inputs[first]["sha256"]
         inputs.append(entry)
         for side in st.side_files:  # listed once per source, with the hash its first task made
-            known = side_files.setdefault(
-                (task.source, side.file),
-                {
-                    "source": task.source,
-                    "file": side.file,
-                    "layout": task.file.layout,
-                    "split": None,
-                    "bytes": side.bytes,
-                    "sha256": side.sha256,
-                    "read": 0,
-                    "kind": "side",
-                },
-            )
+            known = side_files.setdefault((task.source, side.file), {
+                "source": task.source,
+                "file": side.file,
+                "layout": task.file.layout,
+                "split": None,
+                "bytes": side.bytes,
+                "sha256": side.sha256,
+                "read": 0,
+                "kind": "side",
+            })
             known["sha256"] = known["sha256"] or side.sha256
         read[task.source] += st.read
         rejected[task.source].update(st.rejected)

@@ -194,7 +194,9 @@ def _file_facts(
         return 0, None
 
 
-def _side_file_stats(ctx: BuildContext, adapter: Adapter, index: int) -> list[SideFileStats]:
+def _side_file_stats(
+    ctx: BuildContext, adapter: Adapter, index: int
+) -> list[SideFileStats]:
     """The side files of scan task ``index``, each hashed by the first task of its source
     that lists it (finalize copies that hash to the others)."""
     task = ctx.scan_tasks[index]

@@ -146,7 +146,9 @@ def _wanted_keys(
     return wanted
 
 
-def _first_keys(out: Path, name: str, left: dict[str, int], *, grouped: bool) -> dict[str, str]:
+def _first_keys(
+    out: Path, name: str, left: dict[str, int], *, grouped: bool
+) -> dict[str, str]:
     """The keys of the parquet ``name`` whose task still wants samples (``left`` counts
     down), as ``{sample key: tar key prefix}``."""
     with open_build_file(out, name) as fh:
