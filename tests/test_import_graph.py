@@ -180,3 +180,17 @@ def test_the_check_sees_what_it_must() -> None:
     planted = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}
     assert cycles(planted) == [["a", "b", "c"]]
     assert a_cycle(planted, ["a", "b", "c"]) == ["a", "b", "c", "a"]
+
+
+def test_every_model_has_the_one_strict_base() -> None:
+    """One strict base (core/models.py): a model on plain BaseModel would drop a
+    misspelt key silently."""
+    offenders = []
+    for name, path in module_names().items():
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.ClassDef) and name != "tio_data.core.models":
+                bases = {b.id for b in node.bases if isinstance(b, ast.Name)}
+                bases |= {b.attr for b in node.bases if isinstance(b, ast.Attribute)}
+                if "BaseModel" in bases:
+                    offenders.append(f"{name}.{node.name}")
+    assert not offenders, f"models on BaseModel, not core.models.StrictModel: {offenders}"

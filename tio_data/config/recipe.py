@@ -25,10 +25,11 @@ from pathlib import Path
 from typing import Any, ClassVar, Literal, TypeVar
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, Field, ValidationError, model_validator
 from yaml.nodes import MappingNode, Node, ScalarNode, SequenceNode
 
 from tio_data.core.image_ids import ImageIdError, parse_global_id
+from tio_data.core.models import FrozenModel
 from tio_data.core.token_lengths import TokensSpec
 from tio_data.errors import TioDataError
 from tio_data.io.safe_io import FileTooLargeError, NotRegularFileError, read_regular
@@ -73,11 +74,7 @@ class RecipeError(TioDataError, ValueError):
     """A recipe that cannot be used; the message names the file and the problem."""
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-class SourceSpec(_Strict):
+class SourceSpec(FrozenModel):
     adapter: str = Field(description="registered adapter name, e.g. 'guesswhat'")
     path: str = Field(description="the source's folder, relative to --sources")
     images: str | None = Field(
@@ -86,7 +83,7 @@ class SourceSpec(_Strict):
     options: dict[str, Any] = Field(default_factory=dict, description="adapter options")
 
 
-class TaskEntry(_Strict):
+class TaskEntry(FrozenModel):
     source: str
     task: str
     p: float = Field(
@@ -100,7 +97,7 @@ class TaskEntry(_Strict):
     style: int | None = Field(default=None, description="fix the style (e.g. 0 for test sets)")
 
 
-class SplitSpec(_Strict):
+class SplitSpec(FrozenModel):
     tasks: list[TaskEntry] = Field(min_length=1)
     round_total_to: int = Field(
         default=1, ge=1, description="round the split's total down to a multiple (TiO: 512)"
@@ -146,7 +143,7 @@ class SplitSpec(_Strict):
         return self
 
 
-class ShardSpec(_Strict):
+class ShardSpec(FrozenModel):
     """How samples are cut into shards and laid out in them."""
 
     max_samples: int = Field(default=1000, ge=1, description="samples per shard, at most")
@@ -182,7 +179,7 @@ class ShardSpec(_Strict):
         return self
 
 
-class LimitsSpec(_Strict):
+class LimitsSpec(FrozenModel):
     """Bounds on what one input may cost; beyond them a record is a reject, not a crash."""
 
     max_record_bytes: int = Field(
@@ -227,7 +224,7 @@ class LimitsSpec(_Strict):
     )
 
 
-class ImagesSpec(_Strict):
+class ImagesSpec(FrozenModel):
     """How source images become the JPEGs the shards store. Each distinct image is read,
     verified, transformed and encoded once (the build's image stage), whatever the number
     of samples that show it."""
@@ -274,7 +271,7 @@ class ImagesSpec(_Strict):
     )
 
 
-class ExistenceSpec(_Strict):
+class ExistenceSpec(FrozenModel):
     """The wording of the synthesized existence question (``openimages_existence``): the
     released prompts do not contain it, so it is the recipe's, not code's. Each text may
     use ``{category}`` (the category asked about) and nothing else."""
@@ -303,7 +300,7 @@ class ExistenceSpec(_Strict):
         return self
 
 
-class Recipe(_Strict):
+class Recipe(FrozenModel):
     version: Literal[1] = 1
     name: str = Field(pattern=r"^[A-Za-z0-9_.-]+$")
     description: str = ""
@@ -429,7 +426,7 @@ MAX_EXTENDS_DEPTH = 16
 ablations need two levels; the cap turns a runaway chain (generated files) into an error."""
 
 
-class RemoveEntry(_Strict):
+class RemoveEntry(FrozenModel):
     """An entry an extending recipe removes from a split: the ``(source, task)`` entry, or
     with ``task`` unset every entry of ``source``. It must match at least one entry: a typo
     never silently keeps a source in the mixture."""
@@ -444,7 +441,7 @@ class RemoveEntry(_Strict):
         return f"({self.source}, {self.task})" if self.task else f"source {self.source!r}"
 
 
-class SplitChanges(_Strict):
+class SplitChanges(FrozenModel):
     """How an extending recipe changes one output split, in this order: ``remove``, then
     ``tasks`` (an entry whose ``(source, task)`` the split has replaces it in place, so it
     keeps its position, which matters because the rounding takes from the last entries;
@@ -478,7 +475,7 @@ class SplitChanges(_Strict):
         return self
 
 
-class RecipeExtension(_Strict):
+class RecipeExtension(FrozenModel):
     """A recipe written as the changes it makes to another (``extends``), e.g. an ablation
     of ``full.yaml``. The result is an ordinary :class:`Recipe` (validated as one; its hash
     is the resolved recipe's, so how it was spelled does not matter). Changes apply in this

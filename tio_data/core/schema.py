@@ -15,8 +15,9 @@ from __future__ import annotations
 import re
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
+from pydantic import Field, TypeAdapter
 
+from tio_data.core.models import FrozenModel
 from tio_data.core.text import safe_detail
 
 SCHEMA_VERSION = "1.0.0"
@@ -59,11 +60,7 @@ def safe_key_part(value: object) -> str:
     return f"{safe}-h{digest}"
 
 
-class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-class Provenance(_Model):
+class Provenance(FrozenModel):
     """Where a record came from. ``file`` is relative to the sources root."""
 
     file: str
@@ -84,7 +81,7 @@ class Provenance(_Model):
         return ", ".join(parts)
 
 
-class ImageRef(_Model):
+class ImageRef(FrozenModel):
     """An image a record points at, as the scan verified it (decoded in full once).
 
     Exactly one of ``path`` and ``embedded_sha256`` is set. ``width`` and ``height`` are
@@ -108,20 +105,20 @@ class ImageRef(_Model):
     )
 
 
-class ObjectAnn(_Model):
+class ObjectAnn(FrozenModel):
     id: str
     category: str | None = None
     box: PixelXYXY = Field(description="pixel xyxy")
 
 
-class Utterance(_Model):
+class Utterance(FrozenModel):
     """One line of a dialog. ``human`` knows the target; ``agent`` is the robot/questioner."""
 
     speaker: Speaker
     text: str
 
 
-class _Record(_Model):
+class _Record(FrozenModel):
     """What every record kind has: where it is from, which image, and its id.
 
     Boxes in a record are pixel xyxy in the frame of the stored image (``image.width`` x
@@ -178,7 +175,7 @@ class ReferringExpression(_Record):
         return [Utterance(speaker="human", text=e) for e in self.expressions]
 
 
-class DialogRound(_Model):
+class DialogRound(FrozenModel):
     question: str
     answer: str | None = Field(description="null on the last round of a VisDial test dialog")
 
@@ -249,7 +246,7 @@ def record_from_json(text: str | bytes) -> Record:
     return RECORDS.validate_json(text)
 
 
-class SampleImage(_Model):
+class SampleImage(FrozenModel):
     global_id: str
     width: int = Field(gt=0, description="pixels of the stored JPEG")
     height: int = Field(gt=0, description="pixels of the stored JPEG")
@@ -265,12 +262,12 @@ class SampleImage(_Model):
     )
 
 
-class SampleTarget(_Model):
+class SampleTarget(FrozenModel):
     box: PixelXYXY = Field(description="pixel xyxy")
     tokens: str = Field(description="'<bin_a> <bin_b> <bin_c> <bin_d>'")
 
 
-class SampleTokens(_Model):
+class SampleTokens(FrozenModel):
     """The sample's texts in TiO's tokens (README "Token lengths")."""
 
     src: int = Field(description="tokens of src_text with TiO's tokenizer, <s> and </s> included")
@@ -282,7 +279,7 @@ class SampleTokens(_Model):
     tgt_cut: int
 
 
-class Sample(_Model):
+class Sample(FrozenModel):
     """One training sample; every field is present in every sample (null when absent)."""
 
     schema_version: str
@@ -312,7 +309,7 @@ class Sample(_Model):
     recipe: str
 
 
-class ImageGroup(_Model):
+class ImageGroup(FrozenModel):
     """One item of a ``storage: grouped`` shard: an image stored once (``{key}.jpg``) and,
     in ``{key}.json``, every sample of the shard that shows it, each exactly the JSON a
     ``per_sample`` shard would hold for it (its ``image`` is this group's ``image``, but
@@ -345,7 +342,7 @@ class ExportedImageGroup(ImageGroup):
     samples: list[ExportedSample] = Field(min_length=1)  # type: ignore[assignment]
 
 
-class Reject(_Model):
+class Reject(FrozenModel):
     """A record (or, at write time, a sample) that did not make it, and why.
 
     ``split`` and ``image_id`` are filled whenever the record could be read that far: the

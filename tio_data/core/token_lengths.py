@@ -47,8 +47,9 @@ from functools import lru_cache
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
+from tio_data.core.models import StrictModel
 from tio_data.errors import TioDataError
 from tio_data.io.safe_io import FileTooLargeError, NotRegularFileError, read_regular
 
@@ -87,11 +88,9 @@ class TokenizerError(TioDataError):
     """A tokenizer folder that is missing, incomplete or not TiO's kind of tokenizer."""
 
 
-class TokensSpec(BaseModel):
+class TokensSpec(StrictModel):
     """The recipe's ``tokens``: which tokenizer counts, TiO's limits, and what an over-long
     sample becomes (README "Token lengths")."""
-
-    model_config = ConfigDict(extra="forbid")
 
     tokenizer: str | None = Field(
         default=None,
@@ -575,11 +574,7 @@ def _task_tokens(g: _Group, spec: TokensSpec) -> TaskTokens:
 # ---- the manifest's ``tokens`` block (typed: published in the manifest's schema)
 
 
-class _R(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-
-class LengthStats(_R):
+class LengthStats(StrictModel):
     min: int
     max: int
     mean: float
@@ -594,7 +589,7 @@ class LengthStats(_R):
     )
 
 
-class TaskTokens(_R):
+class TaskTokens(StrictModel):
     samples: int = Field(description="samples rendered (written + rejected text_too_long)")
     source: LengthStats = Field(description="tokens of the rendered source, before any cut")
     target: LengthStats
@@ -608,12 +603,12 @@ class TaskTokens(_R):
     )
 
 
-class SplitTokens(_R):
+class SplitTokens(StrictModel):
     all: TaskTokens
     tasks: dict[str, TaskTokens]
 
 
-class TokensReport(_R):
+class TokensReport(StrictModel):
     """Token lengths of every sample with TiO's tokenizer, against its limits."""
 
     tokenizer_sha256: str = Field(description="of the tokenizer files (tokenizer_sha256)")

@@ -6,16 +6,13 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
+from tio_data.core.models import StrictModel
 from tio_data.outputs.manifest import ShardInfo, ToolInfo
 
 
-class _M(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-
-class ExportSource(_M):
+class ExportSource(StrictModel):
     manifest_sha256: str = Field(description="sha256 of the source build's manifest.json")
     recipe: str
     recipe_sha256: str
@@ -24,7 +21,7 @@ class ExportSource(_M):
     train_split: str = Field(description="the split evaluation_images.json is kept out of")
 
 
-class BoxFormatInfo(_M):
+class BoxFormatInfo(StrictModel):
     """The language the boxes are written in (README "Box languages")."""
 
     name: str
@@ -36,7 +33,7 @@ class BoxFormatInfo(_M):
     source: str = Field(description="the published code the rule was written from")
 
 
-class BoxCounts(_M):
+class BoxCounts(StrictModel):
     boxes: int = Field(description="location-token spans rewritten")
     from_target_box: int = Field(description="spans that are the target: from target.box")
     from_tokens: int = Field(
@@ -47,12 +44,12 @@ class BoxCounts(_M):
     targets: int = Field(description="samples whose target.tokens were re-encoded")
 
 
-class ExportSplit(_M):
+class ExportSplit(StrictModel):
     samples: int
     shards: int
 
 
-class ExportManifest(_M):
+class ExportManifest(StrictModel):
     tool: ToolInfo
     kind: Literal["export"] = "export"
     export_version: str

@@ -5,27 +5,24 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
+from tio_data.core.models import StrictModel
 from tio_data.core.token_lengths import TokensReport
 
 
-class _M(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-
-class ToolInfo(_M):
+class ToolInfo(StrictModel):
     name: str
     version: str
 
 
-class RecipeInfo(_M):
+class RecipeInfo(StrictModel):
     name: str
     sha256: str = Field(description="sha256 of the resolved recipe's canonical JSON")
     resolved: dict[str, Any]
 
 
-class InputInfo(_M):
+class InputInfo(StrictModel):
     """A file the build read: a records file (one entry per scan task: a big file is
     several), or a side file such as RefCOCO's ``instances.json`` or OpenImages' class
     list (one entry per source). Images are not listed: each record hashes its own."""
@@ -42,7 +39,7 @@ class InputInfo(_M):
     )
 
 
-class SourceRecords(_M):
+class SourceRecords(StrictModel):
     """Every record read is exactly one of: used, not drawn, excluded, rejected."""
 
     read: int
@@ -54,7 +51,7 @@ class SourceRecords(_M):
     counters: dict[str, int] = Field(description="adapter counters, e.g. bbox_convention/pixel")
 
 
-class SourceExclusion(_M):
+class SourceExclusion(StrictModel):
     """What leakage control removed from one source's training records."""
 
     records_by_id: int = Field(description="training records whose image id is an evaluation image")
@@ -65,7 +62,7 @@ class SourceExclusion(_M):
     images_by_content: int
 
 
-class ExclusionCounts(_M):
+class ExclusionCounts(StrictModel):
     """How the evaluation images were computed (README, "Leakage") and what they removed."""
 
     train_split: str
@@ -100,7 +97,7 @@ class Exclusion(ExclusionCounts):
     file_sha256: str
 
 
-class MixingEntry(_M):
+class MixingEntry(StrictModel):
     split: str
     source: str
     task: str
@@ -110,7 +107,7 @@ class MixingEntry(_M):
     n_rounded: int = Field(description="after rounding the split total down")
 
 
-class SplitInfo(_M):
+class SplitInfo(StrictModel):
     samples: int
     planned: int = Field(description="samples the plan drew (a multiple of round_total_to)")
     shortfall: int = Field(
@@ -127,7 +124,7 @@ class SplitInfo(_M):
     )
 
 
-class CountRow(_M):
+class CountRow(StrictModel):
     split: str
     source: str
     task: str
@@ -135,7 +132,7 @@ class CountRow(_M):
     samples: int
 
 
-class ImagesInfo(_M):
+class ImagesInfo(StrictModel):
     """The stored images, and what the image stage did to produce them (README "Images")."""
 
     unique: int = Field(description="unique global image ids in the shards")
@@ -153,14 +150,14 @@ class ImagesInfo(_M):
     refused: dict[str, int] = Field(description="distinct images refused, by reason")
 
 
-class RejectsInfo(_M):
+class RejectsInfo(StrictModel):
     records: int
     lines: int = Field(description="lines of rejects.jsonl")
     by_reason: dict[str, int]
     write_stage_samples: dict[str, int]
 
 
-class ShardInfo(_M):
+class ShardInfo(StrictModel):
     name: str
     split: str
     epoch: int = Field(description="the split's epoch whose draws the shard holds (0..)")
@@ -170,7 +167,7 @@ class ShardInfo(_M):
     sha256: str
 
 
-class PaperTableRow(_M):
+class PaperTableRow(StrictModel):
     """The training split of one row of TiO's table of its data (spec §5): a source, or
     the four LLaVA files together. The paper's "samples" are records drawn: compare them
     with ``records``; ``samples`` counts every task's sample."""
@@ -183,7 +180,7 @@ class PaperTableRow(_M):
     paper_samples: int | None
 
 
-class Manifest(_M):
+class Manifest(StrictModel):
     tool: ToolInfo
     fingerprint: dict[str, str] = Field(
         description="recipe, exclusion list, tool and schema hashes: what a rerun must match; "

@@ -12,21 +12,18 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
+from tio_data.core.models import StrictModel
 from tio_data.outputs.manifest import ExclusionCounts, MixingEntry
 
 
-class _P(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-
-class RecipeRef(_P):
+class RecipeRef(StrictModel):
     name: str
     sha256: str = Field(description="sha256 of the resolved recipe's canonical JSON")
 
 
-class SourceSplitRecords(_P):
+class SourceSplitRecords(StrictModel):
     """One source's records of one source split: ``read = rejected + excluded + available``."""
 
     read: int = Field(description="records read (accepted and rejected)")
@@ -37,7 +34,7 @@ class SourceSplitRecords(_P):
     available: int = Field(description="what the mixing counts (MixingEntry.count)")
 
 
-class SourcePlan(_P):
+class SourcePlan(StrictModel):
     """One source, as the manifest's ``sources`` entry will give it (``read = rejected +
     excluded + not_drawn + used``), with the split and image counts a build does not list."""
 
@@ -57,14 +54,14 @@ class SourcePlan(_P):
     )
 
 
-class SampleCount(_P):
+class SampleCount(StrictModel):
     split: str
     source: str
     task: str
     samples: int = Field(description="planned samples (every epoch, every repetition)")
 
 
-class SplitSummary(_P):
+class SplitSummary(StrictModel):
     samples: int = Field(description="planned samples: the build's manifest splits[].planned")
     shards: int
     images: int = Field(description="unique global image ids (the manifest's splits[].images)")
@@ -73,7 +70,7 @@ class SplitSummary(_P):
     epochs: int
 
 
-class PlanReport(_P):
+class PlanReport(StrictModel):
     tool_version: str
     recipe: RecipeRef
     image_check: Literal["decode", "header"] = Field(

@@ -19,8 +19,9 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import pyarrow as pa
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
+from tio_data.core.models import StrictModel
 from tio_data.io.files import read_json, tmp_path, write_json
 from tio_data.outputs.manifest import ExclusionCounts, MixingEntry
 
@@ -99,11 +100,7 @@ SHARD_META_SCHEMA = pa.schema(
 )
 
 
-class _Stage(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-
-M = TypeVar("M", bound=_Stage)
+M = TypeVar("M", bound=StrictModel)
 
 
 def read_arrow(path: Path) -> pa.Table:
@@ -124,11 +121,11 @@ def read_stage(path: Path, model: type[M]) -> M:
     return model.model_validate(read_json(path))
 
 
-def write_stage(path: Path, value: _Stage) -> None:
+def write_stage(path: Path, value: StrictModel) -> None:
     write_json(path, value.model_dump(mode="json"))
 
 
-class SideFileStats(_Stage):
+class SideFileStats(StrictModel):
     """A file besides its input file that a scan task read (:meth:`Adapter.side_files`)."""
 
     file: str = Field(description="relative to the sources root (absolute when outside it)")
@@ -138,7 +135,7 @@ class SideFileStats(_Stage):
     )
 
 
-class ScanStats(_Stage):
+class ScanStats(StrictModel):
     """What one scan task read from one input file."""
 
     source: str
@@ -166,7 +163,7 @@ class ScanStats(_Stage):
     )
 
 
-class ShardPlan(_Stage):
+class ShardPlan(StrictModel):
     split: str
     index: int
     start: int = Field(description="first row of the split's plan table")
@@ -174,7 +171,7 @@ class ShardPlan(_Stage):
     epoch: int = Field(description="the epoch whose draws this shard holds")
 
 
-class SplitPlan(_Stage):
+class SplitPlan(StrictModel):
     planned: int = Field(description="samples (rows of the plan table)")
     shards: list[ShardPlan]
     draw: str
@@ -182,7 +179,7 @@ class SplitPlan(_Stage):
     epochs: int
 
 
-class SourceAccounting(_Stage):
+class SourceAccounting(StrictModel):
     records: int
     duplicates: int
     excluded: int
@@ -193,7 +190,7 @@ class SourceAccounting(_Stage):
     not_drawn: int
 
 
-class PlanSummary(_Stage):
+class PlanSummary(StrictModel):
     splits: dict[str, SplitPlan]
     mixing: list[MixingEntry]
     accounting: dict[str, SourceAccounting]
@@ -204,13 +201,13 @@ class PlanSummary(_Stage):
         return [sh for split in sorted(self.splits) for sh in self.splits[split].shards]
 
 
-class FailedSample(_Stage):
+class FailedSample(StrictModel):
     uid: str
     source: str
     reason: str
 
 
-class ShardStats(_Stage):
+class ShardStats(StrictModel):
     shard: str
     split: str
     index: int
