@@ -22,6 +22,7 @@ from tio_data.errors import TioDataError
 
 if TYPE_CHECKING:
     from tio_data.outputs.plan_report import PlanReport
+    from tio_data.pipeline.options import BuildOptions
 
 app = typer.Typer(
     help="Build TiO's interactive-visual-grounding corpus as validated WebDataset shards.\n\n"
@@ -194,33 +195,33 @@ def build(
 
     Example: tio-data build --recipe recipes/ivg.yaml --sources demo/sources --out s3://bucket/ivg
     """
-    from tio_data.pipeline import run_build
+    from tio_data.pipeline import BuildOptions, run_build
     from tio_data.pipeline.object_store import local_out
 
     start = time.monotonic()
     folder = _run(lambda: local_out(out))
-    options: dict[str, Any] = {  # what a build into a folder and into a store share
-        "workers": workers or default_workers(),
-        "executor": _executor_kind(executor),
-        "ray_address": ray_address,
-        "seed": seed,
-        "exclude_images": exclude_images,
-        "keep_work": keep_work,
-        "overwrite": overwrite,
-        "progress": progress,
-        "tokenizer": tokenizer,
-        "unknown_evaluation_images": _unknown_images_policy(strict_leakage),
-    }
+    options = BuildOptions(  # what a build into a folder and into a store share
+        workers=workers or default_workers(),
+        executor=_executor_kind(executor),
+        ray_address=ray_address,
+        seed=seed,
+        exclude_images=exclude_images,
+        keep_work=keep_work,
+        overwrite=overwrite,
+        progress=progress,
+        tokenizer=tokenizer,
+        unknown_evaluation_images=_unknown_images_policy(strict_leakage),
+    )
     if folder is None:
         _build_to_url(
             recipe,
             sources,
             out,
+            options,
             start=start,
             staging=staging,
             keep_staging=keep_staging,
             storage_options=storage_options,
-            **options,
         )
         return
     if staging is not None or keep_staging or storage_options is not None:
@@ -229,7 +230,7 @@ def build(
             f"object store --out (s3://...), not the folder {out}"
         )
         raise typer.Exit(2)
-    result = _run(lambda: run_build(recipe, sources, folder, **options))
+    result = _run(lambda: run_build(recipe, sources, folder, options))
     if result.skipped:
         console.print(f"{plain(out)} already holds this build; nothing to do.")
     print_summary(result.manifest)
@@ -245,10 +246,12 @@ def _build_to_url(
     recipe: Path,
     sources: Path,
     url: str,
+    options: BuildOptions,
     *,
     start: float,
+    staging: Path | None,
+    keep_staging: bool,
     storage_options: str | None,
-    **options: Any,
 ) -> None:
     """``build`` into an object store (:mod:`tio_data.pipeline.object_store`), with its report."""
     from tio_data.pipeline.object_store import build_to_url, parse_storage_options
@@ -258,8 +261,10 @@ def _build_to_url(
             recipe,
             sources,
             url,
+            options,
+            staging=staging,
+            keep_staging=keep_staging,
             storage_options=parse_storage_options(storage_options),
-            **options,
         )
     )
     if result.skipped:
@@ -319,23 +324,19 @@ def plan(
 
     Example: tio-data plan --recipe recipes/ivg.yaml --sources demo/sources --json
     """
+    from tio_data.pipeline import BuildOptions
     from tio_data.pipeline.dry_plan import run_plan
 
     start = time.monotonic()
-    report = _run(
-        lambda: run_plan(
-            recipe,
-            sources,
-            out=out,
-            workers=workers,
-            seed=seed,
-            exclude_images=exclude_images,
-            overwrite=overwrite,
-            progress=progress,
-            decode=decode,
-            unknown_evaluation_images=_unknown_images_policy(strict_leakage),
-        )
+    options = BuildOptions(
+        workers=workers,
+        seed=seed,
+        exclude_images=exclude_images,
+        overwrite=overwrite,
+        progress=progress,
+        unknown_evaluation_images=_unknown_images_policy(strict_leakage),
     )
+    report = _run(lambda: run_plan(recipe, sources, options, out=out, decode=decode))
     if as_json:
         typer.echo(report.model_dump_json(indent=2))
         return

@@ -19,6 +19,7 @@ from tio_data.pipeline.context import BuildContext, resolve_context
 from tio_data.pipeline.executors import ExecutorSpec, executor_session, release_memory, run_tasks
 from tio_data.pipeline.finalize import finalize
 from tio_data.pipeline.image_stage import list_wanted, merge_index, run_image_task
+from tio_data.pipeline.options import BuildOptions
 from tio_data.pipeline.outdir import (
     BuildError,
     OutputLock,
@@ -40,6 +41,7 @@ from tio_data.pipeline.write import run_write_task
 
 __all__ = [
     "BuildError",
+    "BuildOptions",
     "BuildResult",
     "EmptyTrainingSplitError",
     "ExecutorSpec",
@@ -59,23 +61,22 @@ def prepare_context(
     recipe_path: Path,
     sources: Path,
     out: Path,
+    options: BuildOptions | None = None,
     *,
-    seed: int | None = None,
-    exclude_images: Path | None = None,
     image_check: Literal["decode", "header"] = "decode",
-    tokenizer: Path | None = None,
-    unknown_evaluation_images: Literal["error", "warn"] | None = None,
 ) -> BuildContext:
     """The recipe read and checked against the sources (every adapter found its files,
     the split names and task kinds fit): everything a build or a plan needs, before any
-    reading or writing. ``seed`` and ``unknown_evaluation_images`` override the recipe's."""
+    reading or writing. The options' ``seed`` and ``unknown_evaluation_images`` override
+    the recipe's."""
+    options = options or BuildOptions()
     recipe = load_recipe(
-        recipe_path, seed=seed, unknown_evaluation_images=unknown_evaluation_images
+        recipe_path, seed=options.seed, unknown_evaluation_images=options.unknown_evaluation_images
     )
     if not sources.is_dir():
         raise BuildError(f"sources folder not found: {sources}")
-    exclude_ids = load_exclude_list(recipe_path, recipe, exclude_images)
-    tokenizer_dir = resolve_tokenizer(recipe.tokens, recipe_path.parent, tokenizer)
+    exclude_ids = load_exclude_list(recipe_path, recipe, options.exclude_images)
+    tokenizer_dir = resolve_tokenizer(recipe.tokens, recipe_path.parent, options.tokenizer)
     if tokenizer_dir is not None:
         TokenCounter.for_folder(tokenizer_dir)  # a folder that is not TiO's tokenizer fails here
     return resolve_context(
@@ -121,17 +122,8 @@ def run_build(
     recipe_path: Path,
     sources: Path,
     out: Path,
-    *,
-    workers: int = 1,
-    executor: Literal["local", "ray"] = "local",
-    ray_address: str | None = None,
-    seed: int | None = None,
-    exclude_images: Path | None = None,
-    keep_work: bool = False,
-    overwrite: bool = False,
-    progress: bool = True,
-    tokenizer: Path | None = None,
-    unknown_evaluation_images: Literal["error", "warn"] | None = None,
+    options: BuildOptions | None = None,
+    **fields: Any,
 ) -> BuildResult:
     """Build the corpus of a recipe from the source folders under ``sources`` into ``out``.
 
@@ -140,21 +132,16 @@ def run_build(
     rules (reuse, resume, ``--overwrite``, refusing foreign entries) live in
     :mod:`tio_data.pipeline.outdir`. Failures to write ``out`` (full, read-only, ...) are
     a :class:`BuildError` too; the build is then unfinished and a rerun resumes it.
+    ``fields`` replace the options' fields by name (``run_build(r, s, o, workers=2)``).
     """
-    ctx = prepare_context(
-        recipe_path,
-        sources,
-        out,
-        seed=seed,
-        exclude_images=exclude_images,
-        tokenizer=tokenizer,
-        unknown_evaluation_images=unknown_evaluation_images,
-    )
-    spec = ExecutorSpec(kind=executor, workers=workers, ray_address=ray_address)
+    opts = BuildOptions.of(options, **fields)
+    ctx = prepare_context(recipe_path, sources, out, opts)
+    spec = ExecutorSpec(kind=opts.executor, workers=opts.workers, ray_address=opts.ray_address)
+    progress = opts.progress
     wd = ctx.workdir
     create_out(ctx.out)
     with OutputLock(ctx.out), output_errors(wd):
-        if prepare_out(wd, ctx.fingerprint(), overwrite=overwrite, keep_work=keep_work):
+        if prepare_out(wd, ctx.fingerprint(), overwrite=opts.overwrite, keep_work=opts.keep_work):
             return BuildResult(read_json(wd.manifest), skipped=True)
         with executor_session(spec):  # one pool (or Ray cluster) for every stage
             summary = scan_and_plan(ctx, executor=spec, progress=progress)
@@ -176,6 +163,6 @@ def run_build(
             )
         release_memory()
         manifest = finalize(ctx)
-        if not keep_work:
+        if not opts.keep_work:
             remove_work(wd)
     return BuildResult(manifest, skipped=False)

@@ -20,7 +20,7 @@ import tempfile
 from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -36,7 +36,7 @@ from tio_data.outputs.plan_report import (
     SourceSplitRecords,
     SplitSummary,
 )
-from tio_data.pipeline import prepare_context, scan_and_plan
+from tio_data.pipeline import BuildOptions, prepare_context, scan_and_plan
 from tio_data.pipeline.context import BuildContext
 from tio_data.pipeline.outdir import BuildError, OutputLock, create_out, output_errors, prepare_out
 from tio_data.pipeline.plan import make_plan
@@ -48,15 +48,11 @@ from tio_data.pipeline.stages import PlanSummary, ScanStats, read_stage
 def run_plan(
     recipe_path: Path,
     sources: Path,
+    options: BuildOptions | None = None,
     *,
     out: Path | None = None,
-    workers: int = 1,
-    seed: int | None = None,
-    exclude_images: Path | None = None,
-    overwrite: bool = False,
-    progress: bool = True,
     decode: bool | None = None,
-    unknown_evaluation_images: Literal["error", "warn"] | None = None,
+    **fields: Any,
 ) -> PlanReport:
     """Scan and plan the build of ``recipe_path`` from ``sources`` (the arguments of
     :func:`tio_data.pipeline.run_build`); returns what it would write.
@@ -64,7 +60,9 @@ def run_plan(
     ``decode`` (default: only with ``out``) makes the scan decode every image, as a build
     does, so that image rejects are counted and a build can resume from the scan;
     without it the scan reads headers only (no pixel decoded), which is what makes a plan
-    fast, at the price of not seeing corrupt pixel data."""
+    fast, at the price of not seeing corrupt pixel data. A plan runs on the local
+    executor; ``fields`` replace the options' fields by name."""
+    opts = BuildOptions.of(options, **fields)
     if decode is None:
         decode = out is not None
     if out is not None and not decode:
@@ -76,19 +74,12 @@ def run_plan(
     else:
         target = out
     try:
-        ctx = prepare_context(
-            recipe_path,
-            sources,
-            target,
-            seed=seed,
-            exclude_images=exclude_images,
-            image_check="decode" if decode else "header",
-            unknown_evaluation_images=unknown_evaluation_images,
-        )
+        image_check = "decode" if decode else "header"
+        ctx = prepare_context(recipe_path, sources, target, opts, image_check=image_check)
         wd = ctx.workdir
         create_out(ctx.out)
         with OutputLock(ctx.out), output_errors(wd):
-            finished = prepare_out(wd, ctx.fingerprint(), overwrite=overwrite, keep_work=True)
+            finished = prepare_out(wd, ctx.fingerprint(), overwrite=opts.overwrite, keep_work=True)
             if finished and not wd.plan_summary.is_file():
                 raise BuildError(
                     f"{target} holds this build, finished (its scan was not kept); "
@@ -97,7 +88,7 @@ def run_plan(
             if finished:
                 summary = make_plan(ctx)  # reads the kept plan
             else:
-                summary = scan_and_plan(ctx, executor=workers, progress=progress)
+                summary = scan_and_plan(ctx, executor=opts.workers, progress=opts.progress)
             return _report(ctx, summary, None if out is None else str(out))
     finally:
         if temporary is not None:

@@ -61,8 +61,9 @@ from typing import Any, Literal
 from urllib.parse import unquote
 
 from tio_data.io.files import dumps, read_json, sha256_file
-from tio_data.pipeline import BuildError, BuildResult, prepare_context, run_build
+from tio_data.pipeline import BuildError, BuildOptions, BuildResult, prepare_context, run_build
 from tio_data.pipeline.context import same_configuration
+from tio_data.pipeline.outdir import Holding, overwrite_rule
 from tio_data.pipeline.workdir import WorkDir
 
 LOCK = ".tio-data.lock"
@@ -591,44 +592,22 @@ def _shown(names: tuple[str, ...]) -> str:
 def check_destination(
     contents: RemoteContents, fingerprint: dict[str, Any], url: str, *, overwrite: bool
 ) -> Literal["done", "empty_first", "publish"]:
-    """What to do with the prefix (the remote :func:`tio_data.pipeline.outdir.prepare_out`):
-    ``done`` (it holds this finished build), ``empty_first`` (delete the tio-data build it
-    holds, then publish), ``publish``; anything else is refused before anything is
-    built or deleted."""
-    foreign = _shown(contents.foreign)
-    if overwrite or contents.deleting is not None:
-        if contents.foreign:
-            why = (
-                f"it holds objects tio-data did not write: {foreign}"
-                if contents.ours
-                else f"it is not a tio-data output ({foreign})"
-            )
-            what = "--overwrite refuses to empty" if overwrite else "cannot finish emptying"
-            raise BuildError(f"{what} {url}: {why}")
-        return "empty_first"
-    if contents.manifest is not None:
-        if not same_configuration(contents.manifest.get("fingerprint"), fingerprint):
-            raise BuildError(
-                f"{url} holds a finished build of another recipe, exclusion list or version; "
-                "use another --out or --overwrite"
-            )
-        return "done"
-    publishing = contents.publishing
-    if publishing is not None and publishing.get("fingerprint") != fingerprint:
-        raise BuildError(
-            f"{url} holds an unfinished upload of another recipe, exclusion list or version; "
-            "use another --out or --overwrite"
-        )
-    if contents.foreign and not contents.ours:
-        raise BuildError(
-            f"{url} is not empty and is not a tio-data output ({foreign}); use another --out"
-        )
-    if contents.foreign:
-        raise BuildError(
-            f"{url} holds objects tio-data did not write: {foreign}; an output prefix must hold "
-            "only the build: move them away or use another --out"
-        )
-    return "publish"
+    """What to do with the prefix: ``done`` (it holds this finished build),
+    ``empty_first`` (delete the tio-data build it holds, then publish), ``publish``; by
+    the same rule as a folder (:func:`tio_data.pipeline.outdir.overwrite_rule`), and
+    anything else is refused before anything is built or deleted."""
+    manifest, publishing = contents.manifest, contents.publishing
+    held = Holding(
+        where=url,
+        noun="objects",
+        finished=(manifest.get("fingerprint") or {}) if manifest is not None else None,
+        unfinished=(publishing.get("fingerprint") or {}) if publishing is not None else None,
+        deleting=contents.deleting is not None,
+        ours=contents.ours,
+        foreign=_shown(contents.foreign) if contents.foreign else "",
+    )
+    verdict = overwrite_rule(held, fingerprint, overwrite=overwrite)
+    return {"reuse": "done", "empty_first": "empty_first", "continue": "publish"}[verdict]
 
 
 def empty_destination(store: Store, contents: RemoteContents) -> None:
@@ -730,40 +709,27 @@ def build_to_url(
     recipe_path: Path,
     sources: Path,
     url: str,
+    options: BuildOptions | None = None,
     *,
     staging: Path | None = None,
     keep_staging: bool = False,
     storage_options: dict[str, Any] | None = None,
-    workers: int = 1,
-    executor: Literal["local", "ray"] = "local",
-    ray_address: str | None = None,
-    seed: int | None = None,
-    exclude_images: Path | None = None,
-    keep_work: bool = False,
-    overwrite: bool = False,
-    progress: bool = True,
-    tokenizer: Path | None = None,
-    unknown_evaluation_images: Literal["error", "warn"] | None = None,
+    **fields: Any,
 ) -> PublishResult:
     """Build a recipe into the object store prefix ``url`` (see the module docstring).
 
     Order: check the recipe and sources; take the destination's lock; refuse a prefix
     that holds something else (before hours of building); build into the staging folder
     (resuming there after a kill); publish; release the lock; remove the staging folder
-    unless ``keep_staging`` or ``keep_work`` (which keeps ``.work`` there)."""
+    unless ``keep_staging`` or ``keep_work`` (which keeps ``.work`` there). ``fields``
+    replace the options' fields by name, as in :func:`run_build`."""
+    opts = BuildOptions.of(options, **fields)
+    overwrite, keep_work = opts.overwrite, opts.keep_work
     dest = parse_destination(url)
     own_root = default_staging(dest) if staging is None else None
     build_dir = own_root / "build" if own_root is not None else staging
     assert build_dir is not None
-    fingerprint = prepare_context(
-        recipe_path,
-        sources,
-        build_dir,
-        seed=seed,
-        exclude_images=exclude_images,
-        tokenizer=tokenizer,
-        unknown_evaluation_images=unknown_evaluation_images,
-    ).fingerprint()
+    fingerprint = prepare_context(recipe_path, sources, build_dir, opts).fingerprint()
     store = Store(dest, storage_options or {})
     with RemoteLock(store) as lock:
         contents = survey(store)
@@ -785,19 +751,7 @@ def build_to_url(
             own_root.mkdir(parents=True, exist_ok=True)
             (own_root / "destination.json").write_text(dumps({"url": dest.url}) + "\n")
         result: BuildResult = run_build(
-            recipe_path,
-            sources,
-            build_dir,
-            workers=workers,
-            executor=executor,
-            ray_address=ray_address,
-            seed=seed,
-            exclude_images=exclude_images,
-            keep_work=keep_work,
-            overwrite=overwrite or other,
-            progress=progress,
-            tokenizer=tokenizer,
-            unknown_evaluation_images=unknown_evaluation_images,
+            recipe_path, sources, build_dir, opts, overwrite=overwrite or other
         )
         done = publish(store, build_dir, fingerprint, lock, overwrite=overwrite)
     kept = _remove_staging(own_root, build_dir, keep=keep_staging or keep_work)

@@ -30,7 +30,7 @@ from contextlib import contextmanager, suppress
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import Any
+from typing import Any, Literal
 
 from tio_data.errors import TioDataError
 from tio_data.io.files import (
@@ -478,28 +478,72 @@ def empty_out(wd: WorkDir, contents: OutContents) -> None:
 # ---------------------------------------------------------------- deciding
 
 
-def _check_reusable(wd: WorkDir, contents: OutContents, fingerprint: dict[str, str]) -> None:
-    assert contents.manifest is not None
-    if not same_configuration(contents.manifest.get("fingerprint"), fingerprint):
-        raise BuildError(
-            f"{wd.out} holds a finished build of another recipe, exclusion list or version; "
-            "use another --out or --overwrite"
-        )
+@dataclass(frozen=True)
+class Holding:
+    """What a destination (OUT, or an object store prefix) holds, as the overwrite rule
+    sees it: the same rule for both, so a folder and a prefix refuse the same things."""
+
+    where: str  # the folder or URL, for messages
+    noun: str  # "entries" (a folder) or "objects" (a prefix)
+    finished: object  # the recorded fingerprint of the finished build it holds ({}: none
+    # recorded), None when it holds no finished build
+    unfinished: object  # the fingerprint of an unfinished build or upload, or None
+    deleting: bool  # an interrupted --overwrite left something to delete
+    ours: bool  # some record says tio-data wrote here
+    foreign: str  # the entries tio-data did not write, shown ("" when none)
 
 
-def _check_resumable(wd: WorkDir, contents: OutContents, fingerprint: dict[str, str]) -> None:
-    if contents.unfinished and read_json(wd.config) != fingerprint:
+Verdict = Literal["reuse", "empty_first", "continue"]
+
+
+def overwrite_rule(held: Holding, fingerprint: dict[str, Any], *, overwrite: bool) -> Verdict:
+    """What to do with a destination before anything is built or deleted: ``reuse`` (it
+    holds this finished build), ``empty_first`` (delete the tio-data build it holds:
+    ``--overwrite``, or an interrupted one), ``continue`` (empty, or this build
+    unfinished). Anything else is a :class:`BuildError` naming what is in the way."""
+    kind = "folder" if held.noun == "entries" else "prefix"
+    if overwrite or held.deleting:
+        if held.foreign:
+            why = (
+                f"it holds {held.noun} tio-data did not write: {held.foreign}"
+                if held.ours
+                else f"it is not a tio-data output ({held.foreign})"
+            )
+            what = "--overwrite refuses to empty" if overwrite else "cannot finish emptying"
+            raise BuildError(f"{what} {held.where}: {why}")
+        return "empty_first"
+    other = "of another recipe, exclusion list or version; use another --out or --overwrite"
+    if held.finished is not None:
+        if not same_configuration(held.finished, fingerprint):
+            raise BuildError(f"{held.where} holds a finished build {other}")
+        return "reuse"
+    if held.unfinished is not None and held.unfinished != fingerprint:
+        raise BuildError(f"{held.where} holds an unfinished build {other}")
+    if held.foreign and not held.ours:
         raise BuildError(
-            f"{wd.out} holds an unfinished build of another recipe, exclusion list or version; "
-            "use another --out or --overwrite"
+            f"{held.where} is not empty and is not a tio-data output ({held.foreign}); "
+            "use another --out"
         )
-    if not contents.ours and contents.foreign:
-        raise BuildError(f"{wd.out} is not empty and is not a tio-data output; use another --out")
-    if contents.foreign:
+    if held.foreign:
         raise BuildError(
-            f"{wd.out} holds entries tio-data did not write: {_foreign_text(contents)}; an output "
-            "folder must hold only the build: move them away or use another --out"
+            f"{held.where} holds {held.noun} tio-data did not write: {held.foreign}; an output "
+            f"{kind} must hold only the build: move them away or use another --out"
         )
+    return "continue"
+
+
+def _holding(wd: WorkDir, contents: OutContents) -> Holding:
+    manifest = contents.manifest
+    finished = (manifest.get("fingerprint") or {}) if manifest is not None else None
+    return Holding(
+        where=str(wd.out),
+        noun="entries",
+        finished=finished,
+        unfinished=read_json(wd.config) if contents.unfinished else None,
+        deleting=contents.deleting is not None,
+        ours=contents.ours,
+        foreign=_foreign_text(contents) if contents.foreign else "",
+    )
 
 
 def prepare_out(
@@ -514,24 +558,16 @@ def prepare_out(
     Anything else, and any foreign entry next to a build that would be written, is
     refused before anything is deleted."""
     contents = survey(wd)
-    if overwrite or contents.deleting is not None:
-        if contents.foreign:
-            why = (
-                f"it holds entries tio-data did not write: {_foreign_text(contents)}"
-                if contents.ours
-                else f"it is not a tio-data output ({_foreign_text(contents)})"
-            )
-            what = "--overwrite refuses to empty" if overwrite else "cannot finish emptying"
-            raise BuildError(f"{what} {wd.out}: {why}")
+    verdict = overwrite_rule(_holding(wd, contents), fingerprint, overwrite=overwrite)
+    if verdict == "empty_first":
         empty_out(wd, contents)  # also what an interrupted --overwrite left to delete
         contents = survey(wd)
-    if contents.manifest is not None:
-        _check_reusable(wd, contents, fingerprint)
+        verdict = overwrite_rule(_holding(wd, contents), fingerprint, overwrite=False)
+    if verdict == "reuse":
         remove_trash(wd)
         if not keep_work:
             remove_work(wd)
         return True
-    _check_resumable(wd, contents, fingerprint)
     remove_temporaries(wd, contents)
     if wd.work.name in contents.owned and not contents.unfinished:
         _remove(wd.work)  # abandoned before config.json was written
