@@ -12,7 +12,7 @@ from typing import Any
 
 import pytest
 
-from tio_data.adapters import get_adapter
+from tio_data.adapters import get_adapter, tasks_of
 from tio_data.adapters.base import ReadContext, SourceNotFoundError
 from tio_data.config.recipe import SourceSpec
 from tio_data.core.schema import Detection, ImageRef, ObjectAnn, Provenance, Reject
@@ -59,7 +59,7 @@ VOCAB = {"coco": ("cup", "dog", "person", "teddy bear")}  # absent: dog, teddy b
 
 
 def test_task_contract() -> None:
-    assert EXISTENCE.adapters == ("coco_instances",) and EXISTENCE.kind == "detection"
+    assert tasks_of("coco_instances") == ("coco_existence",) and EXISTENCE.kind == "detection"
     assert [s.name for s in EXISTENCE.styles] == ["present", "absent"]
 
 

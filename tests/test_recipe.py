@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 import tio_data.config.recipe as recipe_module
+from tio_data.adapters import load_checked_recipe
 from tio_data.config.recipe import P_MAX, RecipeError, load_exclude_list, load_recipe
 
 REPO = Path(__file__).resolve().parents[1]
@@ -122,7 +123,7 @@ def test_seed_override_changes_the_hash() -> None:
 def test_invalid_recipes(tmp_path: Path, old: str, new: str, message: str) -> None:
     path = _edited(tmp_path, old, new)
     with pytest.raises(RecipeError) as exc:
-        load_recipe(path)
+        load_checked_recipe(path)  # the recipe, and its tasks against its adapters
     msg = _one_line(exc)
     assert message in msg
     assert str(path) in msg

@@ -20,7 +20,7 @@ import pyarrow.parquet as pq
 import pytest
 from PIL import Image
 
-from tio_data.adapters import get_adapter
+from tio_data.adapters import get_adapter, tasks_of
 from tio_data.adapters.base import Adapter, ReadContext, SourceNotFoundError
 from tio_data.adapters.refcoco import (
     MAX_REFS_BYTES,
@@ -34,7 +34,7 @@ from tio_data.demo.refcoco import REFCOCO_HUB_SCHEMA, write_refcoco
 from tio_data.demo.writers import _Run
 from tio_data.errors import TioDataError
 from tio_data.pipeline import run_build
-from tio_data.prompts import Draw, RenderError, RenderOptions, get_task, tasks_for
+from tio_data.prompts import Draw, RenderError, RenderOptions, get_task
 from tio_data.tools.validate import validate_build
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "real-samples" / "refcoco"
@@ -669,8 +669,8 @@ def test_render_refuses_a_draw_it_cannot_render() -> None:
 
 
 def test_tasks_are_registered_for_the_adapter() -> None:
-    assert tasks_for("refcoco") == ["refcoco_caption", "refcoco_grounding"]
-    assert {get_task(t).kind for t in tasks_for("refcoco")} == {"referring_expression"}
+    assert sorted(tasks_of("refcoco")) == ["refcoco_caption", "refcoco_grounding"]
+    assert {get_task(t).kind for t in tasks_of("refcoco")} == {"referring_expression"}
     assert get_adapter("refcoco").kind == "referring_expression"
 
 

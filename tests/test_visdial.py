@@ -20,7 +20,7 @@ from typing import Any
 import pytest
 from PIL import Image
 
-from tio_data.adapters import get_adapter
+from tio_data.adapters import get_adapter, tasks_of
 from tio_data.adapters.base import Adapter, ReadContext, SourceNotFoundError
 from tio_data.config.recipe import LimitsSpec, SourceSpec
 from tio_data.core.schema import DialogRound, ImageRef, Provenance, Reject, VisualDialog
@@ -33,7 +33,7 @@ from tio_data.demo.visdial import (
 from tio_data.demo.writers import _Run
 from tio_data.errors import InputDriftError, TioDataError
 from tio_data.pipeline import run_build
-from tio_data.prompts import Draw, RenderError, RenderOptions, get_task, tasks_for
+from tio_data.prompts import Draw, RenderError, RenderOptions, get_task
 from tio_data.tools.validate import validate_build
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "real-samples" / "visdial"
@@ -140,10 +140,9 @@ TWO_ROUNDS = record([("is it a dog", "yes"), ("what color", "brown")])
 
 
 def test_tasks_are_registered_for_visdial() -> None:
-    assert tasks_for("visdial") == ["visdial_answer", "visdial_caption", "visdial_question"]
-    for name in tasks_for("visdial"):
+    assert sorted(tasks_of("visdial")) == ["visdial_answer", "visdial_caption", "visdial_question"]
+    for name in tasks_of("visdial"):
         assert get_task(name).kind == "visual_dialog"
-        assert get_task(name).adapters == ("visdial",)
 
 
 def test_visdial_answer_golden() -> None:

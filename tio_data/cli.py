@@ -473,7 +473,7 @@ def demo(
 
     Example: tio-data demo --directory demo --scale 3 --recipe full
     """
-    from tio_data.config.recipe import load_recipe
+    from tio_data.adapters import load_checked_recipe
     from tio_data.demo import write_demo_sources
     from tio_data.pipeline import run_build
     from tio_data.tools.validate import validate_build
@@ -484,7 +484,7 @@ def demo(
     made = _run(lambda: write_demo_sources(sources, scale))
     console.print(f"demo sources: {made.files} files, {made.images} images in {plain(sources)}")
     demo_recipe = directory / "recipe.yaml"
-    base = _run(lambda: load_recipe(recipe))
+    base = _run(lambda: load_checked_recipe(recipe))
     demo_recipe.write_text(
         f"# written by tio-data demo: {recipe.resolve()} in shards of {shard_samples}\n"
         f"version: 1\nname: {base.name}\nextends: {json.dumps(str(recipe.resolve()))}\n"

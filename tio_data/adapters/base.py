@@ -25,6 +25,7 @@ from functools import cached_property, partial
 from pathlib import Path
 from typing import Any, ClassVar
 
+from tio_data.adapters.source_info import SourceInfo
 from tio_data.config.recipe import LimitsSpec, SourceSpec
 from tio_data.core.boxes import BoxError, check_box_renders, orient_box, validate_pixel_box
 from tio_data.core.image_ids import ImageIdError
@@ -275,6 +276,7 @@ class Adapter(ABC):
 
     name: ClassVar[str]
     kind: ClassVar[RecordKind]  # the record kind it produces (what its tasks render)
+    info: ClassVar[SourceInfo]  # its tasks, image collections, citation, paper row
     default_images: ClassVar[str | None] = None  # image root relative to --sources
 
     def __init__(self, source: str, spec: SourceSpec, sources_root: Path) -> None:

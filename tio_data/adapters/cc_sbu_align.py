@@ -51,7 +51,9 @@ from tio_data.adapters.base import (
     verified_image,
 )
 from tio_data.adapters.llava import TRAIN, document_starts_with
+from tio_data.adapters.source_info import Reference, SourceInfo
 from tio_data.core.image_ids import global_image_id
+from tio_data.core.paper import PaperRow
 from tio_data.core.schema import Caption, Provenance, Reject
 from tio_data.core.text import clean_text
 from tio_data.io.json_documents import JsonItem, iter_json_items
@@ -67,6 +69,24 @@ _ID_RE = re.compile(r"0|[1-9][0-9]{0,19}")
 class CcSbuAlignAdapter(Adapter):
     name = "cc_sbu_align"
     kind = "caption"
+    info = SourceInfo(
+        tasks=("cc_sbu_align_caption",),
+        image_collections=("cc_sbu_align",),
+        references={
+            "cc_sbu_align": Reference(
+                "MiniGPT-4 cc_sbu_align",
+                "cc_sbu_align/filter_cap.json + image/{image_id}.jpg",
+                "D. Zhu, J. Chen, X. Shen, X. Li, M. Elhoseiny. MiniGPT-4: Enhancing "
+                "Vision-Language Understanding with Advanced Large Language Models. "
+                "arXiv:2304.10592, 2023.",
+            )
+        },
+        paper_rows={
+            "cc_sbu_align": PaperRow(
+                "SBU captions (MiniGPT-4 cc_sbu_align)", "caption", 3_400, 3_400
+            )
+        },
+    )
     default_images = None  # the images are in the source folder: {path}/image/
 
     def discover(self) -> list[InputFile]:

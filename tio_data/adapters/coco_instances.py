@@ -90,6 +90,8 @@ from tio_data.adapters.base import (
     pixel_size,
     verified_image,
 )
+from tio_data.adapters.image_collections import COCO, coco_file_name
+from tio_data.adapters.source_info import SourceInfo
 from tio_data.core.boxes import BoxError, check_box_renders, coco_xywh_to_xyxy
 from tio_data.core.image_ids import global_image_id, id_in_file_name, lenient_global_id
 from tio_data.core.schema import Detection, ObjectAnn, Provenance, Reject
@@ -106,10 +108,7 @@ _NAN = float("nan")
 
 def image_relative_path(split: str, year: str, image_id: int) -> str:
     """The official image file of an image id, relative to the image root."""
-    folder = f"{split}{year}"
-    if year == "2014":
-        return f"{folder}/COCO_{folder}_{image_id:012d}.jpg"
-    return f"{folder}/{image_id:012d}.jpg"
+    return coco_file_name(f"{split}{year}", image_id)
 
 
 def _int(value: object) -> int | None:
@@ -142,6 +141,12 @@ class CocoInstancesAdapter(Adapter):
 
     name = "coco_instances"
     kind = "detection"
+    info = SourceInfo(
+        tasks=("coco_existence",),
+        image_collections=("coco",),
+        references={"coco_instances": COCO},
+        paper_rows={},  # not in TiO's mixture: an extra source of existence questions
+    )
     default_images = "coco"
 
     @classmethod

@@ -38,8 +38,11 @@ from tio_data.adapters.base import (
     normalize_pairs,
     pixel_size,
 )
+from tio_data.adapters.image_collections import COCO
+from tio_data.adapters.source_info import Reference, SourceInfo
 from tio_data.core.boxes import coco_xywh_to_xyxy, pixel_xyxy
 from tio_data.core.image_ids import global_image_id, id_in_file_name, lenient_global_id
+from tio_data.core.paper import PaperRow
 from tio_data.core.schema import GroundingGame, Provenance, Reject
 from tio_data.io.readers import Retraction
 
@@ -61,6 +64,20 @@ HUB_COLUMNS = [
 class GuessWhatAdapter(Adapter):
     name = "guesswhat"
     kind = "grounding_game"
+    info = SourceInfo(
+        tasks=("guesswhat_question", "guesswhat_answer", "guesswhat_grounding"),
+        image_collections=("coco",),
+        references={
+            "guesswhat": Reference(
+                "GuessWhat?!",
+                "guesswhat.{train,valid,test}.jsonl.gz, or the hub copy jxu124/guesswhat",
+                "H. de Vries, F. Strub, S. Chandar, O. Pietquin, H. Larochelle, A. Courville. "
+                "GuessWhat?! Visual object discovery through multi-modal dialogue. CVPR 2017.",
+            )
+        },
+        paper_rows={"guesswhat": PaperRow("GuessWhat?!", "VG + dialog", 40_100, 68_700)},
+        cites_images=(COCO,),
+    )
     default_images = "coco"
 
     @classmethod

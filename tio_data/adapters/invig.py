@@ -47,9 +47,12 @@ from tio_data.adapters.base import (
     normalize_pairs,
     pixel_size,
 )
+from tio_data.adapters.image_collections import OPENIMAGES
+from tio_data.adapters.source_info import Reference, SourceInfo
 from tio_data.core.boxes import BoxError, pixel_xyxy, unlabelled_box_to_pixel
 from tio_data.core.image_ids import global_image_id
 from tio_data.core.images import ImageInfo, store_embedded
+from tio_data.core.paper import PaperRow
 from tio_data.core.schema import GroundingGame, Provenance, Reject
 from tio_data.io.readers import ParquetRow, Retraction, parquet_columns
 from tio_data.io.safe_io import NotRegularFileError
@@ -65,6 +68,21 @@ IMAGE_SPLITS = ("train", "validation", "test")  # OpenImages folders under the i
 class InvigAdapter(Adapter):
     name = "invig"
     kind = "grounding_game"
+    info = SourceInfo(
+        tasks=("invig_question", "invig_answer", "invig_grounding"),
+        image_collections=("openimages",),
+        references={
+            "invig": Reference(
+                "InViG",
+                "the hub copy jxu124/invig (parquet), or the raw release ZhangHanbo/invig-dataset",
+                "H. Zhang, Y. Mo, J. Xu, Q. Si, T. Kong. InViG: Interactive Visual-Language "
+                "Disambiguation with 21K Human-to-Human Dialogues. "
+                "https://github.com/ZhangHanbo/invig-dataset, 2023.",
+            )
+        },
+        paper_rows={"invig": PaperRow("InViG", "VG + dialog", 17_700, 18_100)},
+        cites_images=(OPENIMAGES,),
+    )
     default_images = "openimages"
 
     @classmethod

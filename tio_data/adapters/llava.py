@@ -67,8 +67,11 @@ from tio_data.adapters.base import (
     document_parts,
     verified_image,
 )
+from tio_data.adapters.image_collections import COCO, coco_file_name
+from tio_data.adapters.source_info import Reference, SourceInfo
 from tio_data.config.recipe import SourceSpec
 from tio_data.core.image_ids import global_image_id
+from tio_data.core.paper import PaperRow
 from tio_data.core.schema import Conversation, Provenance, Reject, Utterance
 from tio_data.core.text import clean_text
 from tio_data.errors import TioDataError
@@ -117,6 +120,26 @@ def without_image_marker(text: object, counters: Counter[str]) -> object:
 class LlavaAdapter(Adapter):
     name = "llava"
     kind = "conversation"
+    info = SourceInfo(
+        tasks=(
+            "llava_instruct_150k",
+            "llava_conversation_58k",
+            "llava_complex_reasoning_77k",
+            "llava_detail_23k",
+        ),
+        image_collections=("coco",),
+        references={
+            "llava": Reference(
+                "LLaVA-Instruct-150K",
+                "llava_instruct_150k.json, conversation_58k.json, complex_reasoning_77k.json, "
+                "detail_23k.json",
+                "H. Liu, C. Li, Q. Wu, Y. J. Lee. Visual Instruction Tuning. NeurIPS 2023.",
+            )
+        },
+        # the four files are one row of the paper's table
+        paper_rows={"llava": PaperRow("LLaVA", "VQA", 195_400, 257_200)},
+        cites_images=(COCO,),
+    )
     default_images = "coco"
 
     @classmethod
@@ -218,8 +241,8 @@ class LlavaAdapter(Adapter):
         number = int(m.group(1))
         candidates = [
             f"train2017/{name}",
-            f"train2014/COCO_train2014_{number:012d}.jpg",
-            f"val2014/COCO_val2014_{number:012d}.jpg",
+            coco_file_name("train2014", number),
+            coco_file_name("val2014", number),
         ]
         paths = [self.image_file(c) for c in candidates]
         for path in paths:

@@ -97,6 +97,8 @@ from tio_data.adapters.base import (
     SourceNotFoundError,
     verified_image,
 )
+from tio_data.adapters.image_collections import OPENIMAGES
+from tio_data.adapters.source_info import SourceInfo
 from tio_data.config.recipe import SourceSpec
 from tio_data.core.boxes import (
     BoxError,
@@ -107,6 +109,7 @@ from tio_data.core.boxes import (
     validate_pixel_box,
 )
 from tio_data.core.image_ids import ImageIdError, global_image_id
+from tio_data.core.paper import PaperRow
 from tio_data.core.schema import Detection, ObjectAnn, Provenance, Reject
 from tio_data.core.text import TextError, clean_text, safe_detail
 from tio_data.errors import TioDataError
@@ -448,6 +451,12 @@ def _check_row(row: _Row, classes: ClassList) -> _Box:
 class OpenImagesAdapter(Adapter):
     name = "openimages"
     kind = "detection"
+    info = SourceInfo(
+        tasks=("openimages_detection", "openimages_existence"),
+        image_collections=("openimages",),
+        references={"openimages": OPENIMAGES},
+        paper_rows={"openimages": PaperRow("OpenImages", "VG", 28_000, 28_000)},
+    )
     default_images = "openimages"
 
     @classmethod

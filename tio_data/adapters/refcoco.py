@@ -84,12 +84,15 @@ from tio_data.adapters.base import (
     record_id_text,
     verified_image,
 )
+from tio_data.adapters.image_collections import COCO, coco_file_name
+from tio_data.adapters.source_info import Reference, SourceInfo
 from tio_data.core.boxes import (
     check_box_renders,
     coco_xywh_to_xyxy,
     pixel_xyxy,
 )
 from tio_data.core.image_ids import global_image_id, id_in_file_name, lenient_global_id
+from tio_data.core.paper import PaperRow
 from tio_data.core.schema import Provenance, ReferringExpression, Reject
 from tio_data.core.text import clean_text
 from tio_data.errors import TioDataError
@@ -103,7 +106,6 @@ UNREADABLE = "refer-unreadable"  # a refs pickle discover could not load: read()
 SPLIT_BY = ("unc", "umd", "google")  # the order ``split_by: auto`` prefers
 MAX_REFS_BYTES = 256 << 20  # 5x the largest published refs file (RefCOCOg, ~50 MB)
 INSTANCES = "instances.json"
-COCO_IMAGE = "train2014/COCO_train2014_{:012d}.jpg"
 REF_SPLITS = {**SPLIT_ALIASES, "testA": "testA", "testB": "testB", "testC": "testC"}
 TRAIN = "train"
 BOX_AGREEMENT_PX = 0.5  # hub bbox vs its raw_anns box (pixel xyxy), per coordinate
@@ -483,6 +485,44 @@ def _int_id(value: object, what: str) -> int:
 class RefCocoAdapter(Adapter):
     name = "refcoco"
     kind = "referring_expression"
+    info = SourceInfo(
+        tasks=("refcoco_grounding", "refcoco_caption"),
+        image_collections=("coco",),
+        references={
+            "refcoco": Reference(
+                "RefCOCO",
+                "refcoco/refs(unc).p + instances.json (the refer layout), or jxu124/refcoco",
+                "L. Yu, P. Poirson, S. Yang, A. C. Berg, T. L. Berg. Modeling Context in "
+                "Referring Expressions. ECCV 2016.",
+            ),
+            "refcoco+": Reference(
+                "RefCOCO+",
+                "refcoco+/refs(unc).p + instances.json (the refer layout), or jxu124/refcocoplus",
+                "L. Yu, P. Poirson, S. Yang, A. C. Berg, T. L. Berg. Modeling Context in "
+                "Referring Expressions. ECCV 2016.",
+            ),
+            "refcocog": Reference(
+                "RefCOCOg",
+                "refcocog/refs(umd).p or refs(google).p + instances.json, or jxu124/refcocog",
+                "J. Mao, J. Huang, A. Toshev, O. Camburu, A. Yuille, K. Murphy. Generation and "
+                "Comprehension of Unambiguous Object Descriptions. CVPR 2016; the umd split: "
+                "V. K. Nagaraja, V. I. Morariu, L. S. Davis. Modeling Context Between Objects "
+                "for Referring Expression Understanding. ECCV 2016.",
+            ),
+        },
+        paper_rows={
+            "refcoco": PaperRow("RefCOCO", "VG + caption", 12_700, 31_700),
+            "refcocog": PaperRow("RefCOCOg", "VG + caption", 17_400, 33_100),
+            "refcocoplus": PaperRow("RefCOCO+", "VG + caption", 12_700, 31_600),
+        },
+        cites_images=(COCO,),
+        dataset_of_name={
+            "refcoco": "refcoco",
+            "refcoco+": "refcoco+",
+            "refcocoplus": "refcoco+",
+            "refcocog": "refcocog",
+        },
+    )
     default_images = "coco"
 
     @classmethod
@@ -676,7 +716,7 @@ class RefCocoAdapter(Adapter):
     # ----------------------------------------------------------------- one record
 
     def _image_path(self, image_id: int) -> Path:
-        return self.image_file(COCO_IMAGE.format(image_id))
+        return self.image_file(coco_file_name("train2014", image_id))
 
     def _image_peek(self, ref: object, coco: CocoTables | None = None) -> ImagePeek:
         """The image of a rejected ref, known any way it can be: its ``image_id`` read

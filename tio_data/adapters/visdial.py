@@ -80,7 +80,10 @@ from tio_data.adapters.base import (
     document_parts,
     verified_image,
 )
+from tio_data.adapters.image_collections import COCO, coco_file_name
+from tio_data.adapters.source_info import Reference, SourceInfo
 from tio_data.core.image_ids import global_image_id, lenient_global_id
+from tio_data.core.paper import PaperRow
 from tio_data.core.schema import DialogRound, Provenance, Reject, VisualDialog
 from tio_data.core.text import clean_text, safe_detail
 from tio_data.errors import InputDriftError, TioDataError
@@ -123,6 +126,20 @@ class _Unreadable:
 class VisDialAdapter(Adapter):
     name = "visdial"
     kind = "visual_dialog"
+    info = SourceInfo(
+        tasks=("visdial_question", "visdial_answer", "visdial_caption"),
+        image_collections=("coco", "visdial"),
+        references={
+            "visdial": Reference(
+                "VisDial v1.0",
+                "visdial_1.0_{train,val,test}.json, VisualDialog_{val,test}2018 images",
+                "A. Das, S. Kottur, K. Gupta, A. Singh, D. Yadav, J. M. F. Moura, D. Parikh, "
+                "D. Batra. Visual Dialog. CVPR 2017.",
+            )
+        },
+        paper_rows={"visdial": PaperRow("VisDial", "dialog", 103_400, 103_400)},
+        cites_images=(COCO,),
+    )
     default_images = "coco"  # the train images; val/test images: option own_images
 
     @classmethod
@@ -255,7 +272,7 @@ class VisDialAdapter(Adapter):
             global_id = global_image_id("coco", raw_id)
             number = int(global_id.partition(".")[2])
             paths = [
-                self.image_file(f"{folder}/COCO_{folder}_{number:012d}.jpg")
+                self.image_file(coco_file_name(folder, number))
                 for folder in _COCO_FOLDERS
             ]
             return global_id, next((p for p in paths if p.exists()), paths[0])

@@ -358,7 +358,6 @@ class Recipe(FrozenModel):
                         f"splits.{split}: unknown task {entry.task!r}; known tasks: "
                         f"{', '.join(sorted(TASKS))}"
                     )
-                self._check_task_fits_source(split, entry)
                 if entry.style is not None:
                     n = len(TASKS[entry.task].styles)
                     if not 0 <= entry.style < n:
@@ -389,27 +388,6 @@ class Recipe(FrozenModel):
                     f"splits: {other!r} and {name!r} differ only in case; their shard files "
                     "would collide on a case-insensitive file system"
                 )
-
-    def _check_task_fits_source(self, split: str, entry: TaskEntry) -> None:
-        adapter = self.sources[entry.source].adapter
-        task = TASKS[entry.task]
-        if adapter in task.adapters:
-            return
-        fitting = sorted(name for name, t in TASKS.items() if adapter in t.adapters)
-        if not fitting:
-            # No task renders this adapter: most likely a typo. The adapter registry cannot
-            # be asked from here (it imports this module), so the message says both.
-            with_tasks = sorted({a for t in TASKS.values() for a in t.adapters})
-            raise ValueError(
-                f"splits.{split}: task {entry.task} cannot render source {entry.source!r}: no "
-                f"task renders its adapter {adapter!r} (unknown adapter {adapter!r}? adapters "
-                f"with tasks: {', '.join(with_tasks)})"
-            )
-        raise ValueError(
-            f"splits.{split}: task {entry.task} cannot render source {entry.source!r} "
-            f"(adapter {adapter!r}; {entry.task} renders {', '.join(task.adapters)}); "
-            f"tasks for adapter {adapter!r}: {', '.join(fitting)}"
-        )
 
     def canonical_json(self) -> str:
         return json.dumps(self.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))

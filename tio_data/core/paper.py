@@ -18,25 +18,6 @@ class PaperRow:
     samples: int
 
 
-# Keyed by the recipe source name of recipes/full.yaml; llava is the sum of its four files.
-PAPER_TABLE: dict[str, PaperRow] = {
-    "cc_sbu_align": PaperRow("SBU captions (MiniGPT-4 cc_sbu_align)", "caption", 3_400, 3_400),
-    "llava": PaperRow("LLaVA", "VQA", 195_400, 257_200),
-    "visdial": PaperRow("VisDial", "dialog", 103_400, 103_400),
-    "guesswhat": PaperRow("GuessWhat?!", "VG + dialog", 40_100, 68_700),
-    "invig": PaperRow("InViG", "VG + dialog", 17_700, 18_100),
-    "refcoco": PaperRow("RefCOCO", "VG + caption", 12_700, 31_700),
-    "refcocog": PaperRow("RefCOCOg", "VG + caption", 17_400, 33_100),
-    "refcocoplus": PaperRow("RefCOCO+", "VG + caption", 12_700, 31_600),
-    "openimages": PaperRow("OpenImages", "VG", 28_000, 28_000),
-}
+# The rows are declared by the adapters (``SourceInfo.paper_rows``: tio_data.adapters.paper_table).
 PAPER_TOTAL_SAMPLES = 955_000
 PAPER_TOTAL_IMAGES = 135_000
-
-
-def paper_key(source: str, adapter: str) -> str | None:
-    """Which row of the paper's table a recipe source belongs to (the four LLaVA files
-    are one row), or None."""
-    if source in PAPER_TABLE:
-        return source
-    return adapter if adapter in PAPER_TABLE else None

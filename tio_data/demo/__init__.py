@@ -67,35 +67,29 @@ tree written without ``bad_records``.
 
 from __future__ import annotations
 
+import importlib
 import json
-from collections.abc import Callable, Collection
+import pkgutil
+from collections.abc import Collection
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from tio_data.demo.cc_sbu_align import write_cc_sbu_align
-from tio_data.demo.coco_instances import write_coco_instances
 from tio_data.demo.guesswhat import GUESSWHAT_GAMES
 from tio_data.demo.guesswhat import GUESSWHAT_HUB_SCHEMA as GUESSWHAT_HUB_SCHEMA
 from tio_data.demo.invig import INVIG_HUB1_SCHEMA as INVIG_HUB1_SCHEMA
 from tio_data.demo.invig import INVIG_HUB2_SCHEMA as INVIG_HUB2_SCHEMA
 from tio_data.demo.invig import INVIG_HUB3_SCHEMA as INVIG_HUB3_SCHEMA
 from tio_data.demo.invig import INVIG_RECORDS
-from tio_data.demo.llava import write_llava
-from tio_data.demo.openimages import write_openimages
 from tio_data.demo.photos import SYNTHETIC, DemoImages, PhotoRenderer
-from tio_data.demo.refcoco import write_refcoco
 from tio_data.demo.scene import CATEGORIES, Category, category_colour
 from tio_data.demo.tree import (
     MARKER,
     REJECTS_FILE,
     _demo_md,
     _prepare_dir,
-    _write_guesswhat,
-    _write_invig,
 )
-from tio_data.demo.visdial import write_visdial
-from tio_data.demo.writers import _Run
+from tio_data.demo.writers import DEMO_SOURCES, _Run
 
 __all__ = [
     "CATEGORIES",
@@ -110,9 +104,6 @@ __all__ = [
     "category_colour",
     "write_demo_sources",
 ]
-
-
-_Writer = Callable[[_Run, int, bool, list[dict[str, Any]]], dict[str, int]]
 
 
 @dataclass(frozen=True)
@@ -131,28 +122,16 @@ class DemoSummary:
     planted_rejects: int
 
 
-SOURCES: tuple[str, ...] = (
-    "guesswhat",
-    "invig",
-    "refcoco",
-    "visdial",
-    "llava",
-    "cc_sbu_align",
-    "openimages",
-    "coco_instances",
-)
-"""The sources a demo tree holds, in the order they are written; ``sources=`` picks some."""
+def _import_writers() -> None:
+    """Import every module of this package: each source's writer registers itself."""
+    for module in sorted(m.name for m in pkgutil.iter_modules(__path__)):
+        importlib.import_module(f"{__name__}.{module}")
 
-_WRITERS: dict[str, _Writer] = {
-    "guesswhat": _write_guesswhat,
-    "invig": _write_invig,
-    "refcoco": write_refcoco,
-    "visdial": write_visdial,
-    "llava": write_llava,
-    "cc_sbu_align": write_cc_sbu_align,
-    "openimages": write_openimages,
-    "coco_instances": write_coco_instances,
-}
+
+_import_writers()
+SOURCES: tuple[str, ...] = tuple(sorted(DEMO_SOURCES, key=lambda n: DEMO_SOURCES[n].order))
+"""The sources a demo tree holds, in the order they are written (each writer module
+registers itself: :func:`tio_data.demo.writers.demo_writer`); ``sources=`` picks some."""
 
 
 def write_demo_sources(
@@ -192,7 +171,7 @@ def write_demo_sources(
     records: dict[str, int] = {}
     try:
         for name in chosen:
-            records |= _WRITERS[name](run, scale, bad_records, rejects)
+            records |= DEMO_SOURCES[name].write(run, scale, bad_records, rejects)
     except BaseException:
         if renderer is not None:
             renderer.close(cancel=True)

@@ -23,7 +23,7 @@ from typing import Any
 
 from tio_data.demo.llava import _JsonList, inventory
 from tio_data.demo.scene import _Ids, _ImageSpec, _random_objects, _side
-from tio_data.demo.writers import _Run
+from tio_data.demo.writers import _Run, demo_writer
 
 CC_SBU_IMAGES = 10
 """Images per unit of scale; each has one caption, one of them a second one."""
@@ -69,6 +69,7 @@ def _bad_entries(
     ]
 
 
+@demo_writer("cc_sbu_align", order=5, folders=("cc_sbu_align",))
 def write_cc_sbu_align(
     run: _Run, scale: int, bad_records: bool, rejects: list[dict[str, Any]]
 ) -> dict[str, int]:

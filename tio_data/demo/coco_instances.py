@@ -35,7 +35,7 @@ from typing import Any
 
 from tio_data.demo.bad_records import _reject
 from tio_data.demo.scene import CATEGORIES, _Box, _Ids, _ImageSpec, _Obj, _random_objects
-from tio_data.demo.writers import _Run
+from tio_data.demo.writers import _Run, demo_writer
 
 SOURCE = "coco_instances"
 INSTANCES_REL = "coco/annotations/instances_train2014.json"
@@ -96,6 +96,7 @@ def _annotation(
     }
 
 
+@demo_writer("coco_instances", order=7, folders=("coco",))
 def write_coco_instances(
     run: _Run, scale: int, bad_records: bool, rejects: list[dict[str, Any]]
 ) -> dict[str, int]:

@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from tio_data.demo.scene import _Ids, _ImageSpec, _Obj, _random_objects, _side
-from tio_data.demo.writers import _Run
+from tio_data.demo.writers import _Run, demo_writer
 
 LLAVA_RECORDS: dict[str, int] = {
     "conversation_58k": 12,
@@ -222,6 +222,7 @@ def _bad_items(
     ]
 
 
+@demo_writer("llava", order=4, folders=("llava",))
 def write_llava(run: _Run, scale: int, bad_records: bool, rejects: list[dict]) -> dict[str, int]:
     """The four LLaVA files (and their images); returns good records per ``source/split``,
     the recipe's source names being the task names (``llava_conversation_58k``, ...)."""

@@ -44,7 +44,7 @@ from typing import Any
 
 from tio_data.demo.bad_records import _reject
 from tio_data.demo.scene import CATEGORIES, _Box, _ImageSpec, _Obj, _random_box
-from tio_data.demo.writers import _Run
+from tio_data.demo.writers import _Run, demo_writer
 
 SOURCE = "openimages"
 IMAGE_DIR = "openimages"
@@ -216,6 +216,7 @@ def _split_lines(
     return [line for _, _, line in keyed], specs
 
 
+@demo_writer("openimages", order=6, folders=("openimages",))
 def write_openimages(
     run: _Run, scale: int, bad_records: bool, rejects: list[dict[str, Any]]
 ) -> dict[str, int]:

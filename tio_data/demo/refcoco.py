@@ -54,7 +54,7 @@ from tio_data.demo.scene import (
     _random_objects,
     _side,
 )
-from tio_data.demo.writers import _dumps, _hub_schema, _ParquetRows, _Run
+from tio_data.demo.writers import _dumps, _hub_schema, _ParquetRows, _Run, demo_writer
 
 REFCOCO_REFS: dict[str, int] = {"train": 40, "val": 8, "testA": 6, "testB": 6}
 REFCOCOG_REFS: dict[str, int] = {"train": 40, "val": 8, "test": 8}
@@ -375,6 +375,7 @@ def _reject(file: str, reason: str, row: int) -> dict[str, Any]:
 # --------------------------------------------------------------------------- the driver
 
 
+@demo_writer("refcoco", order=2, folders=("refcoco",))
 def write_refcoco(
     run: _Run, scale: int, bad_records: bool, rejects: list[dict[str, Any]]
 ) -> dict[str, int]:

@@ -21,26 +21,15 @@ from tio_data.demo.guesswhat import (
 from tio_data.demo.invig import INVIG_RECORDS, _invig_split, _InvigSplitWriters, _InvigState
 from tio_data.demo.photos import DemoImages
 from tio_data.demo.scene import _ImageSpec
-from tio_data.demo.writers import _Run
+from tio_data.demo.writers import DEMO_SOURCES, _Run, demo_writer
 
 MARKER = "DEMO.md"
 REJECTS_FILE = "EXPECTED_REJECTS.jsonl"
-# Everything a demo run writes at the top level: only these are removed on overwrite.
-_TOP_LEVEL = (
-    MARKER,
-    REJECTS_FILE,
-    "coco",
-    "openimages",
-    "guesswhat",
-    "invig",
-    "refcoco",
-    "visdial",
-    "llava",
-    "cc_sbu_align",
-    "variants",
-)
+# Top-level names several writers share; _top_level adds each writer's own folders.
+_SHARED_TOP_LEVEL = (MARKER, REJECTS_FILE, "coco", "openimages", "variants")
 
 
+@demo_writer("guesswhat", order=0, folders=("guesswhat",))
 def _write_guesswhat(
     run: _Run, scale: int, bad_records: bool, rejects: list[dict[str, Any]]
 ) -> dict[str, int]:
@@ -76,6 +65,7 @@ def _write_guesswhat(
     return records
 
 
+@demo_writer("invig", order=1, folders=("invig",))
 def _write_invig(
     run: _Run, scale: int, bad_records: bool, rejects: list[dict[str, Any]]
 ) -> dict[str, int]:
@@ -103,6 +93,12 @@ def _write_invig(
     return records
 
 
+def _top_level() -> tuple[str, ...]:
+    """Everything a demo run writes at the top level: only these are removed on overwrite."""
+    folders = {f for source in DEMO_SOURCES.values() for f in source.folders}
+    return (*_SHARED_TOP_LEVEL, *sorted(folders - set(_SHARED_TOP_LEVEL)))
+
+
 def _prepare_dir(root: Path) -> None:
     """Create ``root``, or clear a previous demo tree; never touch anything else."""
     if root.exists() and not root.is_dir():
@@ -113,7 +109,7 @@ def _prepare_dir(root: Path) -> None:
                 f"refusing to write demo sources into {root}: the directory is not empty and "
                 f"has no {MARKER} marker, so it is not a previous demo tree"
             )
-        for name in _TOP_LEVEL:
+        for name in _top_level():
             p = root / name
             if p.is_dir() and not p.is_symlink():
                 shutil.rmtree(p)

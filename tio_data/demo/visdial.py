@@ -47,7 +47,7 @@ from typing import Any
 
 from tio_data.demo.bad_records import _reject
 from tio_data.demo.scene import CATEGORIES, _Ids, _ImageSpec, _random_objects
-from tio_data.demo.writers import _Run
+from tio_data.demo.writers import _Run, demo_writer
 
 VISDIAL_DIALOGS: dict[str, int] = {"train": 30, "val": 8, "test": 8}
 VISDIAL_TRAIN_ID_BASE = 200_000_000_000  # COCO ids of the train images (12 digits)
@@ -327,6 +327,7 @@ def _write_truncated(run: _Run, train: _File) -> None:
     run.path(f"{TRUNCATED_DIR}/{_VARIANT_REJECTS}").write_text(lines, encoding="utf-8")
 
 
+@demo_writer("visdial", order=3, folders=("visdial",))
 def write_visdial(
     run: _Run, scale: int, bad_records: bool, rejects: list[dict[str, Any]]
 ) -> dict[str, int]:

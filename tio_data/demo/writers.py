@@ -13,6 +13,7 @@ import gzip
 import io
 import json
 import random
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -210,3 +211,34 @@ class _Writers:
 def _dumps(record: Any) -> bytes:
     """One JSON line as the real files have it: default separators, NaN allowed."""
     return json.dumps(record).encode("utf-8")
+
+
+DemoWriter = Callable[["_Run", int, bool, list[dict[str, Any]]], dict[str, int]]
+
+
+@dataclass(frozen=True)
+class DemoSource:
+    """A source's demo writer, registered by its module (:func:`demo_writer`): the demo
+    tree has no list of sources to edit."""
+
+    name: str  # the adapter's name
+    order: int  # sources are written in this order (it fixes the tree's bytes)
+    folders: tuple[str, ...]  # the top-level folders it writes (an overwrite removes them)
+    write: DemoWriter  # (run, scale, bad_records, rejects) -> good records per "source/split"
+
+
+DEMO_SOURCES: dict[str, DemoSource] = {}
+
+
+def demo_writer(
+    name: str, *, order: int, folders: tuple[str, ...]
+) -> Callable[[DemoWriter], DemoWriter]:
+    """Decorator: register ``write`` as the demo writer of the adapter ``name``."""
+
+    def register(write: DemoWriter) -> DemoWriter:
+        if name in DEMO_SOURCES:
+            raise ValueError(f"demo writer {name!r} is registered twice")
+        DEMO_SOURCES[name] = DemoSource(name, order, folders, write)
+        return write
+
+    return register

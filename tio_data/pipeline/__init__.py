@@ -12,7 +12,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from tio_data.config.recipe import load_exclude_list, load_recipe
+from tio_data.adapters import load_checked_recipe
+from tio_data.config.recipe import load_exclude_list
 from tio_data.core.token_lengths import TokenCounter, resolve_tokenizer
 from tio_data.io.files import read_json
 from tio_data.pipeline.context import BuildContext, resolve_context
@@ -70,7 +71,7 @@ def prepare_context(
     reading or writing. The options' ``seed`` and ``unknown_evaluation_images`` override
     the recipe's."""
     options = options or BuildOptions()
-    recipe = load_recipe(
+    recipe = load_checked_recipe(
         recipe_path, seed=options.seed, unknown_evaluation_images=options.unknown_evaluation_images
     )
     if not sources.is_dir():

@@ -147,7 +147,7 @@ def resolve_context(
             tasks.append(ScanTask(source, i, f))
             splits.setdefault(source, set()).add(f.split)
     check_split_names(recipe, splits)
-    check_task_kinds(recipe, adapters)
+    check_task_options(recipe, adapters)
     for t in tasks:  # size limits first: nothing is read or hashed beyond them
         for path in (t.file.path, *adapters[t.source].side_files(t.file)):
             check_input_size(path, shown_path(sources_root, path), recipe.limits)
@@ -156,17 +156,13 @@ def resolve_context(
     )
 
 
-def check_task_kinds(recipe: Recipe, adapters: dict[str, Adapter]) -> None:
-    """Every task renders the kind of record its source's adapter produces, and accepts
-    the source's options (:meth:`TaskRenderer.source_problem`)."""
+def check_task_options(recipe: Recipe, adapters: dict[str, Adapter]) -> None:
+    """Every task accepts its source's options (:meth:`TaskRenderer.source_problem`);
+    that the task fits the source was checked with the recipe
+    (:func:`tio_data.adapters.load_checked_recipe`)."""
     for split, spec in sorted(recipe.splits.items()):
         for entry in spec.tasks:
-            task, kind = get_task(entry.task), adapters[entry.source].kind
-            if task.kind != kind:
-                raise RecipeError(
-                    f"splits.{split}: task {task.name} renders {task.kind} records, but source "
-                    f"{entry.source!r} gives {kind} records"
-                )
+            task = get_task(entry.task)
             problem = task.source_problem(adapters[entry.source].options)
             if problem is not None:
                 raise RecipeError(f"splits.{split}: source {entry.source!r}: {problem}")

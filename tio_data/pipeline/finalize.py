@@ -12,7 +12,7 @@ import polars as pl
 import pyarrow.parquet as pq
 
 from tio_data import __version__
-from tio_data.core.paper import PAPER_TABLE, paper_key
+from tio_data.adapters import paper_key, paper_table
 from tio_data.core.schema import SCHEMA_VERSION
 from tio_data.core.token_lengths import TokenStats
 from tio_data.errors import TioDataError
@@ -67,13 +67,14 @@ def _train_by_source(shard_tables: list[Path]) -> dict[str, dict[str, int]]:
 def _paper_table(ctx: BuildContext, by_source: dict[str, dict[str, int]]) -> list[dict[str, Any]]:
     """The training split per row of the paper's table (spec §5), beside its numbers."""
     rows: dict[str, dict[str, Any]] = {}
+    table = paper_table()
     for source, counts in by_source.items():
         key = paper_key(source, ctx.recipe.sources[source].adapter)
         name = key or source
         row = rows.setdefault(name, {"source": name, "images": 0, "records": 0, "samples": 0})
         for k in ("images", "records", "samples"):
             row[k] += counts[k]
-        paper = PAPER_TABLE.get(key) if key else None
+        paper = table.get(key) if key else None
         row["paper_images"] = paper.images if paper else None
         row["paper_samples"] = paper.samples if paper else None
     return [rows[k] for k in sorted(rows)]

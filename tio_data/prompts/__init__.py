@@ -4,7 +4,7 @@ Every instruction string TiO was trained on lives in this package and nowhere el
 adapters hand over records, never prompt text.
 
 * :mod:`.core`: TiO's string builder (:func:`make_text_pair`, spec §2, §3).
-* :mod:`.base`: the task contract (:class:`TaskRenderer`: kind, adapters, styles, draw,
+* :mod:`.base`: the task contract (:class:`TaskRenderer`: kind, styles, draw,
   expand, render), :class:`Draw`, and the registry (:func:`get_task`).
 * one module per family of tasks, each registering its tasks when imported (every
   module of the package is imported): :mod:`.games` (GuessWhat?!, InViG), ...
@@ -23,7 +23,6 @@ from tio_data.prompts.base import (
     TaskRenderer,
     get_task,
     register_task,
-    tasks_for,
 )
 from tio_data.prompts.core import (
     PAPER_STOP_INSTRUCTION,
@@ -80,6 +79,5 @@ __all__ = [
     "max_turn",
     "register_task",
     "target_index",
-    "tasks_for",
     "turn_range",
 ]

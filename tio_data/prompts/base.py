@@ -1,8 +1,8 @@
 """The task contract and the task registry.
 
-A task renders one kind of record (``kind``, e.g. ``grounding_game``) from the adapters
-it names (``adapters``: a GuessWhat?! dialog and an InViG dialog are both grounding
-games, but each has its own tasks). For a record it can:
+A task renders one kind of record (``kind``, e.g. ``grounding_game``); which sources it
+renders is the adapters' to say (``SourceInfo.tasks``: a GuessWhat?! dialog and an InViG
+dialog are both grounding games, but each has its own tasks). For a record it can:
 
 * :meth:`TaskRenderer.draw` TiO's training-time choice (style by weight, then whatever
   the style draws: a turn, an expression, a category and its count) from a seeded
@@ -82,12 +82,11 @@ class Rendering:
 
 
 class TaskRenderer(ABC):
-    """One task of spec §4. Subclasses declare their kind, adapters and styles."""
+    """One task of spec §4. Subclasses declare their kind and styles."""
 
     name: ClassVar[str]
     kind: ClassVar[RecordKind]
     styles: ClassVar[tuple[Style, ...]]
-    adapters: ClassVar[tuple[str, ...]]
 
     def style(self, index: int) -> Style:
         if not 0 <= index < len(self.styles):
@@ -199,11 +198,6 @@ def get_task(name: str) -> TaskRenderer:
         ) from None
 
 
-def tasks_for(adapter: str) -> list[str]:
-    """The task names that render records of ``adapter``."""
-    return sorted(name for name, t in TASKS.items() if adapter in t.adapters)
-
-
 __all__ = [
     "TASKS",
     "Draw",
@@ -215,5 +209,4 @@ __all__ = [
     "TurnTask",
     "get_task",
     "register_task",
-    "tasks_for",
 ]

@@ -52,6 +52,5 @@ class CaptionTask(TaskRenderer):
 class CcSbuAlignCaption(CaptionTask):
     name = "cc_sbu_align_caption"
     kind = "caption"
-    adapters = ("cc_sbu_align",)
     styles = (Style(0, "show", 1), Style(1, "describe", 1))
     instructions = ("what does the image show?", "describe the image.")

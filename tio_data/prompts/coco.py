@@ -15,4 +15,3 @@ class CocoExistence(OpenImagesExistence):
     """Is there a {category}? A COCO category of the image (yes) or an absent one (no)."""
 
     name = "coco_existence"
-    adapters = ("coco_instances",)

@@ -201,7 +201,6 @@ class OpenImagesDetection(TaskRenderer):
 
     name = "openimages_detection"
     kind = "detection"
-    adapters = ("openimages",)
     styles = (
         Style(0, "any_k", 2),
         Style(1, "any_more", 2),
@@ -339,7 +338,6 @@ class OpenImagesExistence(TaskRenderer):
 
     name = "openimages_existence"
     kind = "detection"
-    adapters = ("openimages",)
     styles = (Style(0, "present", 1), Style(1, "absent", 1))
 
     def draw(self, record: Detection, rng: random.Random, style: int | None = None) -> Draw:

@@ -189,7 +189,6 @@ class _GroundingTask(DialogTask):
 @register_task
 class GuessWhatQuestion(_QuestionTask):
     name = "guesswhat_question"
-    adapters = ("guesswhat",)
     instruction = "ask a close-ended question to guess what i want."
     human_first = False
     styles = (Style(0, "default", 9), Style(1, "stop", 1, stop=True))
@@ -198,7 +197,6 @@ class GuessWhatQuestion(_QuestionTask):
 @register_task
 class GuessWhatAnswer(DialogTask):
     name = "guesswhat_answer"
-    adapters = ("guesswhat",)
     instruction: ClassVar[str] = "answer the question based on the region with yes or no."
     styles = (Style(0, "default", 1),)
 
@@ -217,14 +215,12 @@ class GuessWhatAnswer(DialogTask):
 @register_task
 class GuessWhatGrounding(_GroundingTask):
     name = "guesswhat_grounding"
-    adapters = ("guesswhat",)
     human_first = False
 
 
 @register_task
 class InvigQuestion(_QuestionTask):
     name = "invig_question"
-    adapters = ("invig",)
     instruction = "ask a question to guess what i want."
     human_first = True
     styles = (Style(0, "default", 9), Style(1, "stop", 1, stop=True))
@@ -236,7 +232,6 @@ class InvigQuestion(_QuestionTask):
 @register_task
 class InvigAnswer(DialogTask):
     name = "invig_answer"
-    adapters = ("invig",)
     styles = (Style(0, "answer", 9), Style(1, "query", 1))
     _answer = "answer the question based on the region."
     _query = "state your query about the region."
@@ -264,7 +259,6 @@ class InvigAnswer(DialogTask):
 @register_task
 class InvigGrounding(_GroundingTask):
     name = "invig_grounding"
-    adapters = ("invig",)
     human_first = True
 
     def _utterances(self, dialog: DialogText) -> tuple[str, ...]:

@@ -49,7 +49,6 @@ class LlavaTask(TurnTask):
     """A task over the conversations of one LLaVA file (``subset``)."""
 
     kind = "conversation"
-    adapters = ("llava",)
     styles = (Style(0, "default", 1),)
     subset: ClassVar[str]
 

@@ -40,7 +40,6 @@ class _ReferringTask(TaskRenderer):
     """A task over one expression of a referred object; one style, turn 0."""
 
     kind = "referring_expression"
-    adapters = ("refcoco",)
     styles = (Style(0, "default", 1),)
     instruction: ClassVar[str]
 

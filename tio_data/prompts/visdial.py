@@ -56,7 +56,6 @@ class _DialogTurnTask(TurnTask):
     """One instruction over the flat dialog, the turn drawn from ``[0, max_turn]``."""
 
     kind = "visual_dialog"
-    adapters = ("visdial",)
     styles = (Style(0, "default", 1),)
     instruction: ClassVar[str]
     human_first: ClassVar[bool]
@@ -93,6 +92,5 @@ class VisDialAnswer(_DialogTurnTask):
 class VisDialCaption(CaptionTask):
     name = "visdial_caption"
     kind = "visual_dialog"
-    adapters = ("visdial",)
     styles = (Style(0, "show", 1), Style(1, "describe", 1))
     instructions = ("what does the image show?", "describe the image briefly.")
