@@ -28,6 +28,7 @@ import pytest
 from tio_data.core.schema import SCHEMA_VERSION, ImageGroup, Sample
 from tio_data.io.files import dumps, write_json
 from tio_data.io.shard_writer import ShardWriter
+from tio_data.outputs.shard_files import SHARD_META_SCHEMA
 from tio_data.outputs.shard_reader import (
     GroupedShardError,
     ShardReader,
@@ -37,7 +38,6 @@ from tio_data.outputs.shard_reader import (
     split_shards,
 )
 from tio_data.pipeline import run_build
-from tio_data.pipeline.stages import SHARD_META_SCHEMA
 from tio_data.tools.validate import PARQUET_COLUMNS, validate_build
 
 REPO = Path(__file__).resolve().parents[1]

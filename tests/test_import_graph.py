@@ -27,13 +27,10 @@ LAYERS: tuple[tuple[str, ...], ...] = (
 )
 RANK = {name: i for i, layer in enumerate(LAYERS) for name in layer}
 
-# What the layer above the pipeline (tools, loaders, demo) may use of it: the stage
-# contracts (the shard parquet's schema, ShardStats) and, for the export, which writes a
-# folder as a build does, the output folder's rules and the work folder. Nothing else
-# (the stages, the executors) is theirs to reach.
-PIPELINE_FOR_TOOLS = frozenset(
-    {"tio_data.pipeline.stages", "tio_data.pipeline.outdir", "tio_data.pipeline.workdir"}
-)
+# What the layer above the pipeline (tools, loaders, demo) may use of it: only the export,
+# which writes a folder as a build does, uses the output folder's rules and the work
+# folder. The files a build writes are the outputs layer's (shard files, names, manifest).
+PIPELINE_FOR_TOOLS = frozenset({"tio_data.pipeline.outdir", "tio_data.pipeline.workdir"})
 
 
 @functools.cache

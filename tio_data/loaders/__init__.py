@@ -45,6 +45,7 @@ from PIL import Image
 from tio_data.core.boxes import BoxTuple, scale_box
 from tio_data.outputs.build_folder import image_header_problem, load_build_manifest, read_build_text
 from tio_data.outputs.dataset_card import wids_index_name
+from tio_data.outputs.names import MANIFEST
 from tio_data.outputs.shard_reader import missing_split_text, sample_pipeline
 
 TIO_INPUT_SIZE = (512, 512)  # (width, height) of TiO's image input, pixels
@@ -331,7 +332,7 @@ def wids_dataset(out: str | Path, split: str, *, resize: Size = None) -> Any:
 
     index = Path(out) / wids_index_name(split)
     if not index.is_file():
-        if (Path(out) / "manifest.json").is_file():
+        if (Path(out) / MANIFEST).is_file():
             raise FileNotFoundError(f"{index}: no wids index: {missing_split_text(out, split)}")
         raise FileNotFoundError(f"{index}: no wids index (is {out} a finished build?)")
     _check_wids_index(Path(out), split)

@@ -46,6 +46,7 @@ from tio_data.errors import TioDataError
 from tio_data.io.safe_io import NotRegularFileError, file_kind
 from tio_data.outputs.export_manifest import ExportManifest
 from tio_data.outputs.manifest import Manifest
+from tio_data.outputs.names import MANIFEST
 
 MAX_MANIFEST_BYTES = 64 << 20  # a full TiO build's manifest is about 1 MB
 # A stored image is at most limits.max_image_bytes (64 MiB by default); a group's JSON, an
@@ -166,9 +167,9 @@ def load_build_manifest(out: Path | str, *, export: bool | None = None) -> dict[
     out = Path(out)
     if not out.is_dir():
         raise BuildFolderError(f"build folder not found: {out}")
-    path = out / "manifest.json"
+    path = out / MANIFEST
     try:
-        text = read_build_text(out, "manifest.json", max_bytes=MAX_MANIFEST_BYTES)
+        text = read_build_text(out, MANIFEST, max_bytes=MAX_MANIFEST_BYTES)
     except FileNotFoundError:
         what = "is not a finished tio-data build (no manifest.json)"
         raise BuildFolderError(f"{out} {what}") from None

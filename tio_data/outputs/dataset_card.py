@@ -41,18 +41,10 @@ from pydantic import BaseModel
 from tio_data.adapters import images_cited, source_reference
 from tio_data.core.schema import ExportedImageGroup, ExportedSample, ImageGroup, Sample
 from tio_data.io.files import atomic_write_text, dumps
+from tio_data.outputs.names import CARD, shards_txt_name, wids_index_name
 
-CARD = "README.md"
 _SHARD = re.compile(r"^(?P<split>\w+)-(?P<index>[0-9]{6})\.tar$")
 _DTYPES = {str: "string", int: "int64", float: "float64", bool: "bool"}
-
-
-def shards_txt_name(split: str) -> str:
-    return f"{split}.shards.txt"
-
-
-def wids_index_name(split: str) -> str:
-    return f"{split}.wids.json"
 
 
 # --------------------------------------------------------------------------- features

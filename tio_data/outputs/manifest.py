@@ -22,10 +22,9 @@ class RecipeInfo(StrictModel):
     resolved: dict[str, Any]
 
 
-class InputInfo(StrictModel):
-    """A file the build read: a records file (one entry per scan task: a big file is
-    several), or a side file such as RefCOCO's ``instances.json`` or OpenImages' class
-    list (one entry per source). Images are not listed: each record hashes its own."""
+class InputFacts(StrictModel):
+    """What is known of an input file once it is read: the scan's stats of a task and
+    the manifest's entry of a file share these fields."""
 
     source: str
     file: str = Field(description="relative to the sources root")
@@ -34,6 +33,13 @@ class InputInfo(StrictModel):
     bytes: int
     sha256: str | None = Field(description="null when the path is not a regular file")
     read: int = Field(description="records read from this file (including rejects; 0: side)")
+
+
+class InputInfo(InputFacts):
+    """A file the build read: a records file (one entry per scan task: a big file is
+    several), or a side file such as RefCOCO's ``instances.json`` or OpenImages' class
+    list (one entry per source). Images are not listed: each record hashes its own."""
+
     kind: Literal["records", "side"] = Field(
         default="records", description="side: a file read beside a records file"
     )

@@ -41,6 +41,7 @@ from pathlib import Path
 from typing import Any
 
 from tio_data.io.files import dumps
+from tio_data.outputs.names import MANIFEST
 
 # img_{first 32 hex of the source image's sha256}[_e{epoch > 0}][_p{part > 0}]
 GROUP_KEY_RE = re.compile(r"^img_([0-9a-f]{32})(?:_e([1-9][0-9]*))?(?:_p([1-9][0-9]*))?$")
@@ -130,7 +131,7 @@ def missing_split_text(out: str | Path, split: str) -> str:
     """Why a build folder has no shard of ``split``, for the loaders' errors: a split its
     manifest lists with 0 samples (a build may end with an empty evaluation split), a
     split it does not have, or no manifest at all."""
-    manifest = Path(out) / "manifest.json"
+    manifest = Path(out) / MANIFEST
     try:
         splits = json.loads(manifest.read_text(encoding="utf-8"))["splits"]
     except (OSError, ValueError, KeyError, TypeError):
@@ -148,7 +149,7 @@ def split_shards(out: str | Path, split: str) -> list[str]:
     from tio_data.outputs.build_folder import load_build_manifest  # imports pydantic models
 
     out = Path(out)
-    if os.path.lexists(out / "manifest.json"):  # checked: plain shard names of this folder
+    if os.path.lexists(out / MANIFEST):  # checked: plain shard names of this folder
         entries = load_build_manifest(out)["shards"]
         names = sorted(e["name"] for e in entries if e["split"] == split)
     else:

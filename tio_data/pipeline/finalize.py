@@ -20,11 +20,12 @@ from tio_data.io.files import read_json, sha256_file, tmp_path, write_json
 from tio_data.outputs.dataset_card import split_patterns, write_hub_files
 from tio_data.outputs.leakage import EvaluationSet, find_leaks
 from tio_data.outputs.manifest import Manifest
+from tio_data.outputs.shard_files import ShardStats
 from tio_data.pipeline.context import INPUTS_KEY, BuildContext, inputs_digest
 from tio_data.pipeline.image_stage import stage_summary
 from tio_data.pipeline.plan import EmptyTrainingSplitError
 from tio_data.pipeline.scan import first_task_of_its_file, scan_paths
-from tio_data.pipeline.stages import PlanSummary, ScanStats, ShardStats, read_stage
+from tio_data.pipeline.stages import PlanSummary, ScanStats, read_stage
 from tio_data.pipeline.workdir import task_rejects
 
 

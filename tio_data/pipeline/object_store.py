@@ -61,12 +61,12 @@ from typing import Any, Literal
 from urllib.parse import unquote
 
 from tio_data.io.files import dumps, read_json, sha256_file
+from tio_data.outputs.names import DELETING, LOCK, MANIFEST, PUBLISHING, SHARD_SUFFIXES, SIDE_FILES
 from tio_data.pipeline import BuildError, BuildOptions, BuildResult, prepare_context, run_build
 from tio_data.pipeline.context import same_configuration
 from tio_data.pipeline.outdir import Holding, overwrite_rule
 from tio_data.pipeline.workdir import WorkDir
 
-LOCK = ".tio-data.lock"
 # Every request ends in bounded time: a silent or failing server is one error, not a hang.
 # s3fs retries a call (5xx, timeouts) S3FS_RETRIES times (its default: 5), botocore each
 # attempt ``max_attempts`` times; worst case per call about 3 x 2 x read_timeout.
@@ -79,9 +79,6 @@ BOUNDED_CLIENT: dict[str, Any] = {
         "retries": {"max_attempts": 2, "mode": "standard"},
     },
 }
-PUBLISHING = ".tio-data.publish.json"  # an unfinished publish: its files and fingerprint
-MANIFEST = "manifest.json"
-DELETING = ".manifest.json.deleting"  # an --overwrite in progress: the old manifest
 STAGING_ENV = "TIO_DATA_STAGING"
 HEARTBEAT_S = 60.0  # how often a running build refreshes its lock object
 STALE_AFTER_S = 600.0  # a lock not refreshed for this long is stale, wherever its writer runs
@@ -525,13 +522,12 @@ def _safe_names(names: Any) -> set[str]:
 def _manifest_files(manifest: dict[str, Any]) -> set[str]:
     """Every file a finished build's manifest lists (its ``files``, its shards' three
     files, the fixed names), and the manifest."""
-    names = _safe_names(manifest.get("files")) | {MANIFEST, "rejects.jsonl"}
-    names.add("evaluation_images.json")
+    names = _safe_names(manifest.get("files")) | {MANIFEST, *SIDE_FILES}
     for entry in manifest.get("shards", []):
         name = entry.get("name") if isinstance(entry, dict) else None
         if isinstance(name, str) and name.endswith(".tar"):
             stem = name.removesuffix(".tar")
-            names |= _safe_names([stem + s for s in (".tar", ".parquet", ".stats.json")])
+            names |= _safe_names([stem + s for s in SHARD_SUFFIXES])
     return names
 
 

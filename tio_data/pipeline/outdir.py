@@ -40,7 +40,13 @@ from tio_data.io.files import (
     temporary_target,
     write_json,
 )
-from tio_data.outputs.dataset_card import CARD, shards_txt_name, wids_index_name
+from tio_data.outputs.names import (
+    CARD,
+    DELETING,
+    SHARD_SUFFIXES,
+    shards_txt_name,
+    wids_index_name,
+)
 from tio_data.pipeline.context import same_configuration
 from tio_data.pipeline.stages import PlanSummary, read_stage
 from tio_data.pipeline.workdir import WorkDir
@@ -51,7 +57,6 @@ class BuildError(TioDataError, RuntimeError):
 
 
 TRASH_PREFIX = ".work.trash-"  # .work renamed aside just before it is deleted
-SHARD_SUFFIXES = (".tar", ".parquet", ".stats.json")
 _SHARD_TAR = re.compile(r"^[A-Za-z0-9_-]+-\d{6}\.tar$")  # a manifest entry we may delete
 _TRASH = re.compile(rf"^{re.escape(TRASH_PREFIX)}\d+$")
 _SHOWN = 5  # foreign entries named in an error
@@ -318,7 +323,7 @@ class OutContents:
 
 def deleting_manifest(wd: WorkDir) -> Path:
     """Where --overwrite moves the manifest before deleting the build it lists."""
-    return wd.out / f".{wd.manifest.name}.deleting"
+    return wd.out / DELETING
 
 
 def _read_manifest(path: Path) -> dict[str, Any] | None:

@@ -32,6 +32,7 @@ from tio_data.errors import InputDriftError, UnknownEvaluationImageError
 from tio_data.io.files import tmp_path
 from tio_data.io.readers import Retraction
 from tio_data.io.safe_io import open_regular
+from tio_data.outputs.names import STATS_SUFFIX
 from tio_data.pipeline.context import BuildContext, check_input_size, shown_path
 from tio_data.pipeline.render import expansions, unrenderable
 from tio_data.pipeline.stages import (
@@ -62,7 +63,7 @@ def scan_paths(base: Path) -> tuple[Path, Path, Path]:
     return (
         base.with_name(base.name + ".arrow"),
         task_rejects(base),
-        base.with_name(base.name + ".stats.json"),
+        base.with_name(base.name + STATS_SUFFIX),
     )
 
 

@@ -7,9 +7,8 @@ each other.
   ``{i}.stats.json`` (:class:`ScanStats`);
 * plan: ``{split}.parquet`` (:data:`PLAN_SCHEMA`, one row per sample) and ``plan.json``
   (:class:`PlanSummary`);
-* write, per shard: ``{shard}.parquet`` beside the tar (:data:`SHARD_META_SCHEMA`, one
-  row per sample, mirroring :class:`tio_data.core.schema.Sample`) and ``{shard}.stats.json``
-  (:class:`ShardStats`).
+* write, per shard: the files of :mod:`tio_data.outputs.shard_files` (they are the
+  build's output, read by the tools).
 """
 
 from __future__ import annotations
@@ -23,7 +22,7 @@ from pydantic import Field
 
 from tio_data.core.models import StrictModel
 from tio_data.io.files import read_json, tmp_path, write_json
-from tio_data.outputs.manifest import ExclusionCounts, MixingEntry
+from tio_data.outputs.manifest import ExclusionCounts, InputFacts, MixingEntry
 
 # The scan writes two tables per task, row for row: the index (what the image stage and
 # the plan read for every record: small) and the records (read only for the rows a write
@@ -71,35 +70,6 @@ PLAN_SCHEMA = pa.schema(
     ]
 )
 
-SHARD_META_SCHEMA = pa.schema(
-    [
-        ("key", pa.string()),
-        ("split", pa.string()),
-        ("source", pa.string()),
-        ("task", pa.string()),
-        ("style", pa.string()),
-        ("turn", pa.int32()),
-        ("repeat", pa.int32()),
-        ("epoch", pa.int32()),
-        ("weight", pa.float64()),
-        ("record_id", pa.string()),
-        ("image_id", pa.string()),
-        ("image_sha256", pa.string()),
-        ("image_source_sha256", pa.string()),
-        ("width", pa.int32()),
-        ("height", pa.int32()),
-        ("src_text", pa.string()),
-        ("tgt_text", pa.string()),
-        ("target_tokens", pa.string()),
-        # TiO's tokens of the stored texts (null: not counted) and what truncation removed
-        ("src_tokens", pa.int32()),
-        ("tgt_tokens", pa.int32()),
-        ("src_cut", pa.int32()),
-        ("tgt_cut", pa.int32()),
-    ]
-)
-
-
 M = TypeVar("M", bound=StrictModel)
 
 
@@ -135,16 +105,10 @@ class SideFileStats(StrictModel):
     )
 
 
-class ScanStats(StrictModel):
-    """What one scan task read from one input file."""
+class ScanStats(InputFacts):
+    """What one scan task read from one input file (a records file: its split is known)."""
 
-    source: str
-    file: str = Field(description="relative to the sources root")
-    layout: str
     split: str
-    bytes: int
-    sha256: str | None = Field(description="null when the path is not a regular file")
-    read: int = Field(description="records read: records + rejects")
     records: int
     rejected: dict[str, int]
     counters: dict[str, int]
@@ -201,38 +165,13 @@ class PlanSummary(StrictModel):
         return [sh for split in sorted(self.splits) for sh in self.splits[split].shards]
 
 
-class FailedSample(StrictModel):
-    uid: str
-    source: str
-    reason: str
-
-
-class ShardStats(StrictModel):
-    shard: str
-    split: str
-    index: int
-    planned: int
-    samples: int
-    items: int = Field(description="tar items: samples, or image groups (storage: grouped)")
-    bytes: int
-    sha256: str
-    counts: dict[str, int] = Field(description="samples per 'source/task/style'")
-    failed_samples: list[FailedSample]
-    tokens: dict[str, Any] | None = Field(
-        default=None, description="TokenStats.to_json() of the shard; null: not counted"
-    )
-
-
 __all__: list[Any] = [
     "PLAN_SCHEMA",
     "SCAN_INDEX_SCHEMA",
     "SCAN_RECORDS_SCHEMA",
-    "SHARD_META_SCHEMA",
-    "FailedSample",
     "PlanSummary",
     "ScanStats",
     "ShardPlan",
-    "ShardStats",
     "SourceAccounting",
     "SplitPlan",
     "read_arrow",

@@ -34,6 +34,14 @@ from pathlib import Path
 from typing import Any
 
 from tio_data.io.files import write_json
+from tio_data.outputs.names import (
+    EVALUATION_IMAGES,
+    LOCK,
+    MANIFEST,
+    REJECTS,
+    STATS_SUFFIX,
+    shard_stem,
+)
 
 
 @dataclass(frozen=True)
@@ -98,10 +106,10 @@ class WorkDir:
     def plan_evaluation_images(self) -> Path:
         """The evaluation image set the plan kept out of training, read by finalize's
         leakage check (and copied to OUT as :attr:`evaluation_images`)."""
-        return self.plan_dir / "evaluation_images.json"
+        return self.plan_dir / EVALUATION_IMAGES
 
     def shard_name(self, split: str, index: int) -> str:
-        return f"{split}-{index:06d}"
+        return shard_stem(split, index)
 
     def shard_tar(self, split: str, index: int) -> Path:
         return self.out / f"{self.shard_name(split, index)}.tar"
@@ -110,26 +118,26 @@ class WorkDir:
         return self.out / f"{self.shard_name(split, index)}.parquet"
 
     def shard_stats(self, split: str, index: int) -> Path:
-        return self.out / f"{self.shard_name(split, index)}.stats.json"
+        return self.out / f"{self.shard_name(split, index)}{STATS_SUFFIX}"
 
     def write_base(self, split: str, index: int) -> Path:
         return self.work / "write" / self.shard_name(split, index)
 
     @property
     def manifest(self) -> Path:
-        return self.out / "manifest.json"
+        return self.out / MANIFEST
 
     @property
     def rejects(self) -> Path:
-        return self.out / "rejects.jsonl"
+        return self.out / REJECTS
 
     @property
     def evaluation_images(self) -> Path:
-        return self.out / "evaluation_images.json"
+        return self.out / EVALUATION_IMAGES
 
     @property
     def lock(self) -> Path:
-        return self.out / ".tio-data.lock"
+        return self.out / LOCK
 
 
 def done_marker(base: Path) -> Path:

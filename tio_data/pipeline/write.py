@@ -24,6 +24,7 @@ from tio_data.core.schema import SCHEMA_VERSION, Record, Reject, Sample, SampleI
 from tio_data.core.token_lengths import TokenStats, TokenVerdict, apply_policy
 from tio_data.io.files import atomic_write_text, dumps, tmp_path
 from tio_data.io.shard_writer import ShardWriter
+from tio_data.outputs.shard_files import SHARD_META_SCHEMA, FailedSample, ShardStats
 from tio_data.outputs.shard_reader import group_key
 from tio_data.pipeline.context import BuildContext
 from tio_data.pipeline.image_stage import StoredImage, StoredImages
@@ -31,10 +32,7 @@ from tio_data.pipeline.plan import shards_of
 from tio_data.pipeline.render import RenderError, decode_choice, draw_for, render_sample
 from tio_data.pipeline.scan import ScannedRecords
 from tio_data.pipeline.stages import (
-    SHARD_META_SCHEMA,
-    FailedSample,
     PlanSummary,
-    ShardStats,
     read_stage,
     write_stage,
 )

@@ -92,6 +92,12 @@ from tio_data.outputs.export_manifest import (
     ExportSplit,
 )
 from tio_data.outputs.manifest import ShardInfo, ToolInfo
+from tio_data.outputs.names import (
+    MANIFEST,
+    SHARD_SUFFIXES,
+    SIDE_FILES,
+)
+from tio_data.outputs.shard_files import SHARD_META_SCHEMA, ShardStats
 from tio_data.pipeline.outdir import (
     OutputLock,
     create_out,
@@ -100,11 +106,9 @@ from tio_data.pipeline.outdir import (
     remove_work,
     survey,
 )
-from tio_data.pipeline.stages import SHARD_META_SCHEMA, ShardStats
 from tio_data.pipeline.workdir import WorkDir
 
 EXPORT_VERSION = "1.1.0"  # of this folder layout and ExportManifest (1.1: dataset card)
-SIDE_FILES = ("rejects.jsonl", "evaluation_images.json")  # copied byte for byte
 
 _SPAN_RE = re.compile(r"<bin_(\d+)> <bin_(\d+)> <bin_(\d+)> <bin_(\d+)>")
 _TOKEN_RE = re.compile(r"<bin_\d+>")
@@ -381,7 +385,7 @@ def _write_meta(
 def read_source(out: Path) -> tuple[dict[str, Any], str]:
     """A finished tio-data build's manifest and its sha256; an :class:`ExportError` for
     anything else (no folder, no manifest, an export)."""
-    path = out / "manifest.json"
+    path = out / MANIFEST
     try:
         manifest = load_build_manifest(out)  # its schema, plain shard names
     except BuildFolderError as exc:
@@ -393,7 +397,7 @@ def read_source(out: Path) -> tuple[dict[str, Any], str]:
         raise ExportError(
             f"{out} is an export (box format {name}); export from the build it was made from"
         )
-    with open_build_file(out, "manifest.json") as fh:
+    with open_build_file(out, MANIFEST) as fh:
         return manifest, hashlib.file_digest(fh, "sha256").hexdigest()
 
 
@@ -483,7 +487,7 @@ def export_build(
     files = sorted(
         [
             *side,
-            *(f"{s}{suffix}" for s in stems for suffix in (".tar", ".parquet", ".stats.json")),
+            *(f"{s}{suffix}" for s in stems for suffix in SHARD_SUFFIXES),
             *hub_file_names(source),
         ]
     )
@@ -499,10 +503,10 @@ def export_build(
         manifest = _write_export(
             out, stage, source, fmt, fingerprint=fingerprint, files=files, progress=progress
         )
-        write_json(stage / "manifest.json", manifest, indent=1)
+        write_json(stage / MANIFEST, manifest, indent=1)
         for name in files:  # each an atomic rename; the manifest last says it is finished
             os.replace(stage / name, dest / name)
-        os.replace(stage / "manifest.json", wd.manifest)
+        os.replace(stage / MANIFEST, wd.manifest)
         remove_work(wd)
     return manifest
 

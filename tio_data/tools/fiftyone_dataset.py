@@ -66,6 +66,7 @@ from tio_data.errors import TioDataError
 from tio_data.io.files import dumps, sha256_file, tmp_path, writer_tag
 from tio_data.outputs.build_folder import BuildFolderError, load_build_manifest, open_build_file
 from tio_data.outputs.manifest import Manifest
+from tio_data.outputs.names import MANIFEST
 from tio_data.outputs.shard_reader import GroupedShardError, expand_groups
 
 MEDIA_SUFFIX = ".fiftyone-media"
@@ -129,7 +130,7 @@ def media_path(media_dir: Path, sha256: str) -> Path:
 
 def _read_manifest(out: Path) -> Manifest:
     """The build's manifest, checked (:func:`tio_data.outputs.build_folder.load_build_manifest`)."""
-    if not os.path.lexists(out / "manifest.json"):
+    if not os.path.lexists(out / MANIFEST):
         raise FiftyOneExportError(f"{out}: no manifest.json: not a finished tio-data build")
     try:
         return Manifest.model_validate(load_build_manifest(out, export=False))

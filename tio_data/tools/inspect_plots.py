@@ -1,7 +1,7 @@
 """The distributions of ``tio-data inspect`` and the inline SVG charts that draw them.
 
 Every distribution is read from the shard parquet files beside the tars (one metadata
-row per sample, :data:`tio_data.pipeline.stages.SHARD_META_SCHEMA`) with polars, never by
+row per sample, :data:`tio_data.outputs.shard_files.SHARD_META_SCHEMA`) with polars, never by
 decoding an image, and aggregated in the query: memory is bounded by the number of
 histogram bins, not the number of samples.
 

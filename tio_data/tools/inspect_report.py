@@ -45,6 +45,7 @@ from tio_data.outputs.build_folder import (
     open_build_file,
     read_member,
 )
+from tio_data.outputs.names import MANIFEST, REJECTS
 from tio_data.outputs.shard_reader import GroupedShardError, expand_groups
 from tio_data.tools.inspect_plots import (
     AREA_LOG10,
@@ -93,7 +94,7 @@ class ReportResult:
 def load_manifest(out: Path) -> dict[str, Any]:
     """The build's manifest, checked (:func:`tio_data.outputs.build_folder.load_build_manifest`:
     its schema, plain shard names, a regular file): a tampered one is one error."""
-    path = out / "manifest.json"
+    path = out / MANIFEST
     manifest = load_build_manifest(out)
     missing = [k for k in ("counts", "shards", "sources", "rejects", "splits") if k not in manifest]
     if missing:
@@ -397,13 +398,13 @@ def reject_examples(
     for reason, n in manifest["rejects"].get("write_stage_samples", {}).items():
         counts[reason] = counts.get(reason, 0) + int(n)
     examples: dict[str, list[Reject]] = {r: [] for r in counts}
-    path = out / "rejects.jsonl"
+    path = out / REJECTS
     if counts and not path.is_file():
         raise InspectError(
             f"{path}: missing, but the manifest counts {sum(counts.values())} rejects"
         )
     if counts:
-        with open_build_file(out, "rejects.jsonl") as fh:
+        with open_build_file(out, REJECTS) as fh:
             for lineno, line in enumerate(_bounded_lines(fh, path), 1):
                 try:
                     reject = Reject.model_validate_json(line)

@@ -73,8 +73,9 @@ from tio_data.outputs.build_folder import (
 )
 from tio_data.outputs.dataset_card import wids_index_name
 from tio_data.outputs.leakage import EvaluationSet, find_leaks
+from tio_data.outputs.names import EVALUATION_IMAGES, MANIFEST, REJECTS, STATS_SUFFIX
+from tio_data.outputs.shard_files import SHARD_META_SCHEMA, ShardStats
 from tio_data.outputs.shard_reader import GROUP_KEY_RE
-from tio_data.pipeline.stages import SHARD_META_SCHEMA, ShardStats
 from tio_data.tools.box_language import format_info
 
 MAX_PROBLEMS_PER_SHARD = 20
@@ -526,7 +527,7 @@ def _tar_items(
 
 def _check_stats(build: _Build, out: Path, shard: _Shard) -> None:
     report, entry = build.report, shard.entry
-    path = out / Path(shard.name).with_suffix(".stats.json").name
+    path = out / Path(shard.name).with_suffix(STATS_SUFFIX).name
     if (problem := build_file_problem(out, path.name)) is not None:
         report.add(path.name, problem)
         return
@@ -679,7 +680,7 @@ def _read_manifest(out: Path, report: ValidationReport) -> dict[str, Any] | None
     try:
         return load_build_manifest(out)
     except BuildFolderError as exc:
-        report.add("manifest.json", str(exc))
+        report.add(MANIFEST, str(exc))
         return None
 
 
@@ -695,18 +696,18 @@ def _setup(out: Path, manifest: dict[str, Any], report: ValidationReport) -> _Bu
     try:
         fmt = get_box_format(name)
     except UnknownNameError as exc:
-        report.add("manifest.json", str(exc))
+        report.add(MANIFEST, str(exc))
         return None
     if format_info(fmt).model_dump() != manifest["box_format"]:
         report.add(
-            "manifest.json",
+            MANIFEST,
             f"box format {name!r} is not the rule this tio-data writes (the export was made by "
             "another version): its boxes cannot be checked",
         )
         return None
     side = manifest["side_files"]
     for file_name, sha256 in side.items():
-        if file_name == "evaluation_images.json":
+        if file_name == EVALUATION_IMAGES:
             continue
         problem = build_file_problem(out, file_name)
         if problem is None:
@@ -714,7 +715,7 @@ def _setup(out: Path, manifest: dict[str, Any], report: ValidationReport) -> _Bu
                 problem = None if _sha256(fh) == sha256 else "not the bytes the manifest hashed"
         if problem is not None:
             report.add(file_name, problem)
-    file_name = "evaluation_images.json"
+    file_name = EVALUATION_IMAGES
     evaluation = _evaluation_set(out, file_name, side.get(file_name), report)
     train_split = manifest["source"]["train_split"]
     recipe = manifest["source"]["recipe"]
@@ -811,12 +812,12 @@ def _check_build_totals(out: Path, manifest: dict[str, Any], build: _Build) -> N
         parts = rec["rejected"] + rec["excluded"] + rec["not_drawn"] + rec["used"]
         if parts != rec["read"]:
             report.add(f"source {source}", f"records do not add up: {rec}")
-    if (problem := build_file_problem(out, "rejects.jsonl")) is not None:
-        report.add("rejects.jsonl", problem)
+    if (problem := build_file_problem(out, REJECTS)) is not None:
+        report.add(REJECTS, problem)
         return
     lines = 0
-    with open_build_file(out, "rejects.jsonl") as fh:  # counted in chunks: a line may be huge
+    with open_build_file(out, REJECTS) as fh:  # counted in chunks: a line may be huge
         while chunk := fh.read(1 << 20):
             lines += chunk.count(b"\n")
     if lines != manifest["rejects"]["lines"]:
-        report.add("rejects.jsonl", "line count differs from the manifest")
+        report.add(REJECTS, "line count differs from the manifest")
