@@ -191,3 +191,16 @@ def test_every_model_has_the_one_strict_base() -> None:
                 if "BaseModel" in bases:
                     offenders.append(f"{name}.{node.name}")
     assert not offenders, f"models on BaseModel, not core.models.StrictModel: {offenders}"
+
+
+def test_pipeline_functions_read_as_their_steps() -> None:
+    """No function of the pipeline over about 60 lines: a stage body is its steps."""
+    long = []
+    for name, path in module_names().items():
+        if name.startswith("tio_data.pipeline"):
+            for node in ast.walk(ast.parse(path.read_text(), str(path))):
+                if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                    lines = (node.end_lineno or node.lineno) - node.lineno + 1
+                    if lines > 64:
+                        long.append(f"{name}.{node.name}: {lines} lines")
+    assert not long, long

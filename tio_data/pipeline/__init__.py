@@ -88,7 +88,7 @@ def prepare_context(
 def scan_and_plan(
     ctx: BuildContext, *, executor: ExecutorSpec | int, progress: bool
 ) -> PlanSummary:
-    """Stages 1 and 2: every scan task (finished ones skipped), then the plan
+    """Stages 1 to 3: every scan task (finished ones skipped), the images, the plan
     (``executor`` an int: that many local worker processes)."""
     if isinstance(executor, int):
         executor = ExecutorSpec(workers=executor)

@@ -1,10 +1,12 @@
-"""Stage 4, finalize: gather every task's outputs (in task order) into ``manifest.json``
-and ``rejects.jsonl``, check that the counts add up and that no evaluation image reached
-the training split, and only then declare success (the manifest is written last)."""
+"""Stage 5 of 5 (scan, images, plan, write, finalize), finalize: gather every task's outputs
+(in task order) into ``manifest.json`` and ``rejects.jsonl``, check that the counts add up
+and that no evaluation image reached the training split, and only then declare success (the
+manifest is written last)."""
 
 from __future__ import annotations
 
 from collections import Counter, defaultdict
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +21,8 @@ from tio_data.errors import TioDataError
 from tio_data.io.files import read_json, sha256_file, tmp_path, write_json
 from tio_data.outputs.dataset_card import split_patterns, write_hub_files
 from tio_data.outputs.leakage import EvaluationSet, find_leaks
-from tio_data.outputs.manifest import Manifest
+from tio_data.outputs.manifest import InputFacts, Manifest
+from tio_data.outputs.names import SHARD_SUFFIXES
 from tio_data.outputs.shard_files import ShardStats
 from tio_data.pipeline.context import INPUTS_KEY, BuildContext, inputs_digest
 from tio_data.pipeline.image_stage import stage_summary
@@ -93,30 +96,68 @@ def _concatenate(parts: list[Path], out: Path) -> int:
     return lines
 
 
+@dataclass
+class _ScanOutputs:
+    """What the scan tasks left, gathered in scan order."""
+
+    inputs: list[dict[str, Any]] = field(default_factory=list)  # the manifest's inputs
+    reject_files: list[Path] = field(default_factory=list)  # rejects.jsonl's parts, in order
+    read: Counter[str] = field(default_factory=Counter)  # records read per source
+    rejected: dict[str, Counter[str]] = field(default_factory=lambda: defaultdict(Counter))
+    counters: dict[str, Counter[str]] = field(default_factory=lambda: defaultdict(Counter))
+
+
+@dataclass
+class _WriteOutputs:
+    """What the write tasks left, gathered in shard order."""
+
+    shards: list[dict[str, Any]] = field(default_factory=list)  # the manifest's shards
+    counts: Counter[tuple[str, str, str, str]] = field(default_factory=Counter)
+    failed: dict[tuple[str, str], list[str]] = field(default_factory=lambda: defaultdict(list))
+    rejects: Counter[str] = field(default_factory=Counter)  # failed samples per reason
+    samples_by_split: Counter[str] = field(default_factory=Counter)
+    tokens: TokenStats = field(default_factory=TokenStats)
+    reject_files: list[Path] = field(default_factory=list)
+
+
 def finalize(ctx: BuildContext) -> dict[str, Any]:
+    """Gather, check (a training split left empty, a leak, counts that do not add up),
+    then write rejects.jsonl, evaluation_images.json and, last, manifest.json."""
     wd = ctx.workdir
     plan = read_stage(wd.plan_summary, PlanSummary)
-    shards = plan.shards()
-    used = {s: acc.used for s, acc in plan.accounting.items()}
+    scan = _gather_scan(ctx, plan)
+    written = _gather_write(ctx, plan)
+    _check_training_written(ctx, plan, written)
+    _check_no_leak(ctx, plan)
+    records = _account(ctx, plan, scan, written)
+    manifest = _manifest(ctx, plan, scan, written, records)
+    # the dataset card, shard lists and wids indexes: what the hub tooling reads
+    hub_files = write_hub_files(wd.out, manifest)
+    manifest["files"] = sorted([*manifest["files"], *hub_files])
+    manifest = Manifest.model_validate(manifest).model_dump(mode="json")
+    # rejects.jsonl's temporary only now: nothing that can fail above leaves one in OUT
+    parts = [*scan.reject_files, wd.plan_rejects, *written.reject_files]
+    manifest["rejects"]["lines"] = _concatenate(parts, tmp_path(wd.rejects))
+    tmp_path(wd.rejects).replace(wd.rejects)
+    write_json(wd.evaluation_images, read_json(wd.plan_evaluation_images))
+    write_json(wd.manifest, manifest, indent=1)
+    return manifest
 
-    # ---- inputs and read-stage rejects, in scan order
-    inputs: list[dict[str, Any]] = []
+
+def _gather_scan(ctx: BuildContext, plan: PlanSummary) -> _ScanOutputs:
+    """Every scan task's stats: the inputs (a file split over several tasks hashed once,
+    by its first; side files once per source), its rejects file, its counts; then the
+    plan's rejects per source (records read twice, images refused)."""
+    wd, out = ctx.workdir, _ScanOutputs()
     side_files: dict[tuple[str, str], dict[str, Any]] = {}  # (source, file) -> its entry
-    reject_files: list[Path] = []  # concatenated, in this order, into rejects.jsonl
-    read: Counter[str] = Counter()
-    rejected: dict[str, Counter[str]] = defaultdict(Counter)
-    counters: dict[str, Counter[str]] = defaultdict(Counter)
     for i, task in enumerate(ctx.scan_tasks):
         _, rejects_path, stats_path = scan_paths(wd.scan_base(task.source, task.index))
         st = read_stage(stats_path, ScanStats)
-        entry = st.model_dump(
-            include={"source", "file", "layout", "split", "bytes", "sha256", "read"}
-        )
-        entry["kind"] = "records"
+        entry = st.model_dump(include=set(InputFacts.model_fields)) | {"kind": "records"}
         first = first_task_of_its_file(ctx, i)
         if first != i:  # one file, several tasks: the first one hashed it
-            entry["sha256"] = inputs[first]["sha256"]
-        inputs.append(entry)
+            entry["sha256"] = out.inputs[first]["sha256"]
+        out.inputs.append(entry)
         for side in st.side_files:  # listed once per source, with the hash its first task made
             known = side_files.setdefault((task.source, side.file), {
                 "source": task.source,
@@ -129,28 +170,26 @@ def finalize(ctx: BuildContext) -> dict[str, Any]:
                 "kind": "side",
             })
             known["sha256"] = known["sha256"] or side.sha256
-        read[task.source] += st.read
-        rejected[task.source].update(st.rejected)
-        counters[task.source].update(st.counters)
-        reject_files.append(rejects_path)
-    inputs += side_files.values()
-    reject_files.append(wd.plan_rejects)
+        out.read[task.source] += st.read
+        out.rejected[task.source].update(st.rejected)
+        out.counters[task.source].update(st.counters)
+        out.reject_files.append(rejects_path)
+    out.inputs += side_files.values()
     for s, acc in plan.accounting.items():
         if acc.duplicates:
-            rejected[s]["duplicate_record"] += acc.duplicates
-        rejected[s].update(acc.image_rejected)
+            out.rejected[s]["duplicate_record"] += acc.duplicates
+        out.rejected[s].update(acc.image_rejected)
+    return out
 
-    # ---- shards and write-stage failures, in shard order
-    shard_entries, counts_rows = [], Counter()
-    failed: dict[tuple[str, str], list[str]] = defaultdict(list)  # (source, uid) -> reasons
-    write_rejects: Counter[str] = Counter()
-    samples_by_split: Counter[str] = Counter()
-    token_stats = TokenStats()
-    for sh in shards:
+
+def _gather_write(ctx: BuildContext, plan: PlanSummary) -> _WriteOutputs:
+    """Every shard's stats: its manifest entry, its sample counts, its failed samples."""
+    wd, out = ctx.workdir, _WriteOutputs()
+    for sh in plan.shards():
         st = read_stage(wd.shard_stats(sh.split, sh.index), ShardStats)
         if st.tokens is not None:
-            token_stats.merge(TokenStats.from_json(st.tokens))
-        shard_entries.append(
+            out.tokens.merge(TokenStats.from_json(st.tokens))
+        out.shards.append(
             {
                 "name": st.shard,
                 "split": sh.split,
@@ -161,27 +200,34 @@ def finalize(ctx: BuildContext) -> dict[str, Any]:
                 "sha256": st.sha256,
             }
         )
-        samples_by_split[sh.split] += st.samples
+        out.samples_by_split[sh.split] += st.samples
         for key, n in st.counts.items():
             source, task, style = key.split("/")
-            counts_rows[(sh.split, source, task, style)] += n
+            out.counts[(sh.split, source, task, style)] += n
         for g in st.failed_samples:
-            failed[(g.source, g.uid)].append(g.reason)
-            write_rejects[g.reason] += 1
-        base = wd.write_base(sh.split, sh.index)
-        reject_files.append(task_rejects(base))
+            out.failed[(g.source, g.uid)].append(g.reason)
+            out.rejects[g.reason] += 1
+        out.reject_files.append(task_rejects(wd.write_base(sh.split, sh.index)))
+    return out
 
+
+def _check_training_written(ctx: BuildContext, plan: PlanSummary, written: _WriteOutputs) -> None:
     train = ctx.recipe.train_split
-    if train in plan.splits and samples_by_split[train] == 0:
+    if train in plan.splits and written.samples_by_split[train] == 0:
         raise EmptyTrainingSplitError(
             f"splits.{train}: every one of its {plan.splits[train].planned} planned samples "
             "failed at write time (their images changed or broke after the scan), so there "
-            f"is nothing to train on; the reasons are in {wd.work}/write"
+            f"is nothing to train on; the reasons are in {ctx.workdir.work}/write"
         )
-    evaluation_tmp = wd.plan_evaluation_images
-    evaluation = EvaluationSet.read(evaluation_tmp)
+
+
+def _check_no_leak(ctx: BuildContext, plan: PlanSummary) -> None:
+    """The leakage gate: the training shards as written, against the evaluation set."""
+    wd, train = ctx.workdir, ctx.recipe.train_split
+    evaluation = EvaluationSet.read(wd.plan_evaluation_images)
     leaks = find_leaks(
-        [wd.shard_parquet(s.split, s.index) for s in shards if s.split == train], evaluation
+        [wd.shard_parquet(s.split, s.index) for s in plan.shards() if s.split == train],
+        evaluation,
     )
     if leaks:
         raise LeakageError(
@@ -189,27 +235,35 @@ def finalize(ctx: BuildContext) -> dict[str, Any]:
             "nothing was published): " + "; ".join(leaks[:3])
         )
 
-    # A record counts as used when at least one of its planned samples was written;
-    # if every one failed at write time it is a rejected record (with the first reason).
-    records: dict[str, dict[str, int]] = {}
-    if failed:
+
+def _account(
+    ctx: BuildContext, plan: PlanSummary, scan: _ScanOutputs, written: _WriteOutputs
+) -> dict[str, dict[str, Any]]:
+    """Per source: every record read is exactly one of rejected, excluded, not drawn,
+    used (an :class:`AccountingError` when not). A record counts as used when at least
+    one of its planned samples was written; if every one failed at write time it is a
+    rejected record (with the first reason)."""
+    used = {s: acc.used for s, acc in plan.accounting.items()}
+    rejected = scan.rejected
+    if written.failed:
         planned: Counter[tuple[str, str]] = Counter()
         for split in plan.splits:
-            t = pq.read_table(wd.plan_table(split), columns=["source", "uid"])
+            t = pq.read_table(ctx.workdir.plan_table(split), columns=["source", "uid"])
             for s, u in zip(
                 t.column("source").to_pylist(), t.column("uid").to_pylist(), strict=True
             ):
-                if (s, u) in failed:
+                if (s, u) in written.failed:
                     planned[(s, u)] += 1
-        for (s, u), reasons in sorted(failed.items()):
+        for (s, u), reasons in sorted(written.failed.items()):
             if len(reasons) == planned[(s, u)]:
                 used[s] -= 1
                 rejected[s][reasons[0]] += 1
+    records: dict[str, dict[str, Any]] = {}
     for s in sorted(ctx.recipe.sources):
         acc = plan.accounting[s]
         rej = dict(sorted(rejected[s].items()))
         rec = {
-            "read": read[s],
+            "read": scan.read[s],
             "rejected": sum(rej.values()),
             "excluded": acc.excluded,
             "not_drawn": acc.not_drawn,
@@ -220,46 +274,56 @@ def finalize(ctx: BuildContext) -> dict[str, Any]:
         records[s] = {
             **rec,
             "rejected_by_reason": rej,
-            "counters": dict(sorted(counters[s].items())),
+            "counters": dict(sorted(scan.counters[s].items())),
         }
+    return records
 
+
+def _splits(
+    plan: PlanSummary, written: _WriteOutputs, images_by_split: dict[str, int]
+) -> dict[str, dict[str, Any]]:
+    splits = {}
+    for split in sorted(plan.splits):
+        info = plan.splits[split]
+        samples = written.samples_by_split[split]
+        splits[split] = {
+            "samples": samples,
+            "planned": info.planned,
+            "shortfall": info.planned - samples,
+            "round_total_to": info.round_total_to,
+            "shards": sum(1 for e in written.shards if e["split"] == split),
+            "images": images_by_split.get(split, 0),
+        }
+    return splits
+
+
+def _manifest(
+    ctx: BuildContext,
+    plan: PlanSummary,
+    scan: _ScanOutputs,
+    written: _WriteOutputs,
+    records: dict[str, dict[str, Any]],
+) -> dict[str, Any]:
+    """The manifest's body (before the hub files and its validation)."""
+    wd, shards, train = ctx.workdir, plan.shards(), ctx.recipe.train_split
     by_reason: Counter[str] = Counter()
-    for s in records:
-        by_reason.update(records[s]["rejected_by_reason"])
+    for r in records.values():
+        by_reason.update(r["rejected_by_reason"])
     counts = [
         {"split": sp, "source": so, "task": ta, "style": st, "samples": n}
-        for (sp, so, ta, st), n in sorted(counts_rows.items())
+        for (sp, so, ta, st), n in sorted(written.counts.items())
     ]
     images_by_split, unique_images = _image_counts(
         [wd.shard_parquet(s.split, s.index) for s in shards]
     )
     train_tables = [wd.shard_parquet(s.split, s.index) for s in shards if s.split == train]
-    paper_rows = _paper_table(ctx, _train_by_source(train_tables))
-    splits = {}
-    for split in sorted(plan.splits):
-        info = plan.splits[split]
-        written = samples_by_split[split]
-        splits[split] = {
-            "samples": written,
-            "planned": info.planned,
-            "shortfall": info.planned - written,
-            "round_total_to": info.round_total_to,
-            "shards": sum(1 for e in shard_entries if e["split"] == split),
-            "images": images_by_split.get(split, 0),
-        }
     shard_files = [
-        p.name
-        for s in shards
-        for p in (
-            wd.shard_tar(s.split, s.index),
-            wd.shard_parquet(s.split, s.index),
-            wd.shard_stats(s.split, s.index),
-        )
+        f"{wd.shard_name(s.split, s.index)}{suffix}" for s in shards for suffix in SHARD_SUFFIXES
     ]
     counter = ctx.token_counter()
     manifest = {
         "tool": {"name": "tio-data", "version": __version__},
-        "fingerprint": {**ctx.fingerprint(), INPUTS_KEY: inputs_digest(inputs)},
+        "fingerprint": {**ctx.fingerprint(), INPUTS_KEY: inputs_digest(scan.inputs)},
         "schema_version": SCHEMA_VERSION,
         "recipe": {
             "name": ctx.recipe.name,
@@ -267,39 +331,30 @@ def finalize(ctx: BuildContext) -> dict[str, Any]:
             "resolved": ctx.recipe.model_dump(mode="json"),
         },
         "seed": ctx.recipe.seed,
-        "inputs": inputs,
+        "inputs": scan.inputs,
         "sources": records,
         "exclusion": {
             **plan.exclusion.model_dump(mode="json"),
             "file": wd.evaluation_images.name,
-            "file_sha256": sha256_file(evaluation_tmp),
+            "file_sha256": sha256_file(wd.plan_evaluation_images),
         },
         "mixing": [m.model_dump(mode="json") for m in plan.mixing],
-        "splits": splits,
+        "splits": _splits(plan, written, images_by_split),
         "counts": counts,
         "storage": ctx.recipe.shard.storage,
         "images": {"unique": unique_images, **stage_summary(ctx)},
-        "tokens": None if counter is None else token_stats.report(ctx.recipe.tokens, counter),
+        "tokens": None if counter is None else written.tokens.report(ctx.recipe.tokens, counter),
         "rejects": {
             "records": sum(r["rejected"] for r in records.values()),
-            "lines": 0,  # set below, once the manifest is complete
+            "lines": 0,  # set once the manifest is complete
             "by_reason": dict(sorted(by_reason.items())),
-            "write_stage_samples": dict(sorted(write_rejects.items())),
+            "write_stage_samples": dict(sorted(written.rejects.items())),
         },
-        "samples": sum(samples_by_split.values()),
-        "paper_table": paper_rows,
-        "shards": shard_entries,
+        "samples": sum(written.samples_by_split.values()),
+        "paper_table": _paper_table(ctx, _train_by_source(train_tables)),
+        "shards": written.shards,
         "files": sorted([wd.rejects.name, wd.evaluation_images.name, *shard_files]),
     }
     for split, pattern in split_patterns(manifest).items():
         manifest["splits"][split]["pattern"] = pattern
-    # the dataset card, shard lists and wids indexes: what the hub tooling reads
-    hub_files = write_hub_files(wd.out, manifest)
-    manifest["files"] = sorted([*manifest["files"], *hub_files])
-    manifest = Manifest.model_validate(manifest).model_dump(mode="json")
-    # rejects.jsonl's temporary only now: nothing that can fail above leaves one in OUT
-    manifest["rejects"]["lines"] = _concatenate(reject_files, tmp_path(wd.rejects))
-    tmp_path(wd.rejects).replace(wd.rejects)
-    write_json(wd.evaluation_images, read_json(evaluation_tmp))
-    write_json(wd.manifest, manifest, indent=1)
     return manifest

@@ -1,4 +1,5 @@
-"""Stage 2, images: verify, transform and encode each distinct image once.
+"""Stage 2 of 5 (scan, images, plan, write, finalize), images: verify, transform and encode
+each distinct image once.
 
 Between the scan and the draw. Its work is every distinct image (by the sha256 of the
 source bytes) of every record a recipe split may draw from: the plan's pools (records of
@@ -38,6 +39,7 @@ from tio_data.core.images import (
     ImageError,
     ImageInfo,
     ImageTransform,
+    ShardImage,
     embedded_path,
     prepare_shard_image,
     read_image,
@@ -138,7 +140,6 @@ def run_image_task(ctx: BuildContext, index: int) -> int:
         return read_arrow(wd.image_index_part(index)).num_rows
     wanted = read_arrow(wd.images_wanted).slice(index * IMAGES_PER_TASK, IMAGES_PER_TASK)
     transform = ImageTransform.from_spec(ctx.recipe.images)
-    limits = ctx.recipe.limits
     rows: list[dict[str, Any]] = []
     pack_path = wd.image_pack(index)
     tmp = tmp_path(pack_path)
@@ -146,33 +147,8 @@ def run_image_task(ctx: BuildContext, index: int) -> int:
     with open(tmp, "wb") as pack:
         for w in wanted.to_pylist():
             sha = w["image_sha256"]
-            if w["image_path"] is not None:
-                path = ctx.sources_root / w["image_path"]
-            else:
-                path = embedded_path(wd.images, w["image_embedded"] or "")
-            oriented = (w["image_width"], w["image_height"])
-            stored = oriented_size(*oriented, w["image_orientation"])  # its own inverse
             try:
-                data = read_image(path, max_bytes=limits.max_image_bytes)
-                if hashlib.sha256(data).hexdigest() != sha:
-                    raise ImageError("image_changed", "the file changed since the scan read it")
-                scanned = ImageInfo(
-                    format=w["image_format"],
-                    width=stored[0],
-                    height=stored[1],
-                    orientation=w["image_orientation"],
-                    mode=w["image_mode"],
-                    sha256=sha,
-                )
-                shard = prepare_shard_image(
-                    data, scanned=scanned, transform=transform, max_pixels=limits.max_image_pixels
-                )
-                if (shard.source_width, shard.source_height) != oriented:
-                    raise ImageError(
-                        "image_size_mismatch",
-                        f"decoded {shard.source_width}x{shard.source_height}, the header said "
-                        f"{oriented[0]}x{oriented[1]}",
-                    )
+                shard = _prepare(ctx, w, transform)
             except ImageError as err:
                 rows.append(_refused(sha, err))
                 continue
@@ -201,6 +177,39 @@ def run_image_task(ctx: BuildContext, index: int) -> int:
     write_arrow(wd.image_index_part(index), pa.Table.from_pylist(rows, schema=INDEX_SCHEMA))
     mark_done(base)
     return len(rows)
+
+
+def _prepare(ctx: BuildContext, w: dict[str, Any], transform: ImageTransform) -> ShardImage:
+    """One wanted image read, checked against what the scan hashed and read of its
+    header, and prepared for the shards; an :class:`ImageError` when it cannot be."""
+    wd, limits, sha = ctx.workdir, ctx.recipe.limits, w["image_sha256"]
+    if w["image_path"] is not None:
+        path = ctx.sources_root / w["image_path"]
+    else:
+        path = embedded_path(wd.images, w["image_embedded"] or "")
+    oriented = (w["image_width"], w["image_height"])
+    stored = oriented_size(*oriented, w["image_orientation"])  # its own inverse
+    data = read_image(path, max_bytes=limits.max_image_bytes)
+    if hashlib.sha256(data).hexdigest() != sha:
+        raise ImageError("image_changed", "the file changed since the scan read it")
+    scanned = ImageInfo(
+        format=w["image_format"],
+        width=stored[0],
+        height=stored[1],
+        orientation=w["image_orientation"],
+        mode=w["image_mode"],
+        sha256=sha,
+    )
+    shard = prepare_shard_image(
+        data, scanned=scanned, transform=transform, max_pixels=limits.max_image_pixels
+    )
+    if (shard.source_width, shard.source_height) != oriented:
+        raise ImageError(
+            "image_size_mismatch",
+            f"decoded {shard.source_width}x{shard.source_height}, the header said "
+            f"{oriented[0]}x{oriented[1]}",
+        )
+    return shard
 
 
 def merge_index(ctx: BuildContext, n_tasks: int) -> None:

@@ -1,4 +1,5 @@
-"""Stage 2, plan: TiO's mixing rule (spec §5) over the scanned records.
+"""Stage 3 of 5 (scan, images, plan, write, finalize), plan: TiO's mixing rule (spec §5) over
+the scanned records.
 
 Per output split and ``(source, task, p)`` entry: ``n = int(p * count)`` with ``count``
 the source's records in that split (for the training split: after excluding every
@@ -266,136 +267,170 @@ def make_plan(ctx: BuildContext, analysis: Analysis | None = None) -> PlanSummar
     wd = ctx.workdir
     if wd.plan_summary.exists():
         return read_stage(wd.plan_summary, PlanSummary)
-    recipe = ctx.recipe
-    seed = recipe.seed
     a = analysis if analysis is not None else analyse(ctx)
-    sources, scanned, valid, excluded = a.sources, a.scanned, a.valid, a.excluded
     all_pools = pool_rows(ctx, a)
     refused, image_rejects = _image_rejects(ctx, a, all_pools)
-    used: dict[str, np.ndarray] = {s: np.zeros(scanned[s].num_rows, dtype=bool) for s in sources}
-
+    used = {s: np.zeros(a.scanned[s].num_rows, dtype=bool) for s in a.sources}
     mixing: list[MixingEntry] = []
     split_info: dict[str, SplitPlan] = {}
     wd.plan_dir.mkdir(parents=True, exist_ok=True)
-    for split in sorted(recipe.splits):
-        spec = recipe.splits[split]
-        pools: dict[str, np.ndarray] = {}
+    for split in sorted(ctx.recipe.splits):
+        spec = ctx.recipe.splits[split]
+        pools = {}
         for s in {e.source for e in spec.tasks}:
             rows = all_pools[(split, s)]
             pools[s] = rows[~refused[s][rows]]
-        counts = [len(pools[e.source]) for e in spec.tasks]
-        raw_n = [int(e.p * c) for e, c in zip(spec.tasks, counts, strict=True)]
-        final_n = _round_down(raw_n, spec.round_total_to)
-        groups: list[tuple[TaskEntry, int, np.ndarray]] = []  # (entry, repeat, scan rows)
-        for entry, count, n0, n in zip(spec.tasks, counts, raw_n, final_n, strict=True):
-            mixing.append(
-                MixingEntry(
-                    split=split,
-                    source=entry.source,
-                    task=entry.task,
-                    p=entry.p,
-                    count=count,
-                    n=n0,
-                    n_rounded=n,
-                )
-            )
-            t = scanned[entry.source]
-            uids = t.column("uid")
-
-            def keys_of(
-                rows: np.ndarray,
-                repeat: int,
-                entry: TaskEntry = entry,
-                uids: pa.ChunkedArray = uids,
-                split: str = split,
-            ) -> np.ndarray:
-                return _hashes(uids.take(pa.array(rows)), seed, "draw", split, entry, repeat)
-
-            for repeat, chosen in _repetitions(pools[entry.source], n, keys_of):
-                used[entry.source][chosen] = True
-                groups.append((entry, repeat, chosen))
-        out = wd.plan_table(split)
-        tmp = tmp_path(out)
-        size = recipe.shard.max_samples
-        shards: list[ShardPlan] = []
-        n_rows = 0
-        # One row group per shard (a write task reads only its own), and each epoch in
-        # shards of its own: the same records, each epoch its own order and draws.
-        with pq.ParquetWriter(tmp, PLAN_SCHEMA) as writer:
-            for epoch in range(spec.epochs):
-                parts = [
-                    _plan_rows(ctx, split, spec.draw, entry, repeat, chosen, scanned, epoch)
-                    for entry, repeat, chosen in groups
-                ]
-                table = pa.concat_tables(parts) if parts else PLAN_SCHEMA.empty_table()
-                table, cuts = _order_and_cut(
-                    table, recipe.shard.sample_order, size, seed, split, epoch
-                )
-                for start, stop in cuts:
-                    writer.write_table(table.slice(start, stop - start), row_group_size=size)
-                    shards.append(
-                        ShardPlan(
-                            split=split,
-                            index=len(shards),
-                            start=n_rows + start,
-                            stop=n_rows + stop,
-                            epoch=epoch,
-                        )
-                    )
-                n_rows += table.num_rows
-        tmp.replace(out)
-        split_info[split] = SplitPlan(
-            planned=n_rows,
-            shards=shards,
-            draw=spec.draw,
-            round_total_to=spec.round_total_to,
-            epochs=spec.epochs,
-        )
-
-    refused_by_reason: dict[str, Counter[str]] = {s: Counter() for s in sources}
-    for r in image_rejects:
-        refused_by_reason[r.source][r.reason] += 1
-    accounting = {
-        s: SourceAccounting(
-            records=int(scanned[s].num_rows),
-            duplicates=int((~valid[s]).sum()),
-            excluded=int(excluded[s].sum()),
-            image_rejected=dict(sorted(refused_by_reason[s].items())),
-            used=int(used[s].sum()),
-            not_drawn=int((valid[s] & ~excluded[s] & ~refused[s] & ~used[s]).sum()),
-        )
-        for s in sources
-    }
-    evaluation, eval_splits = a.evaluation, a.eval_splits
+        groups = _draw_split(ctx, split, pools, a.scanned, mixing)
+        for entry, _, chosen in groups:
+            used[entry.source][chosen] = True
+        split_info[split] = _write_split_plan(ctx, split, groups, a.scanned)
     summary = PlanSummary(
         splits=split_info,
         mixing=mixing,
-        accounting=accounting,
-        exclusion=ExclusionCounts.model_validate(
-            {
-                "train_split": recipe.train_split,
-                "evaluation_splits": eval_splits,
-                "image_ids_from_evaluation_splits": evaluation.from_splits,
-                "image_ids_from_rejected_records": evaluation.from_rejected,
-                "image_ids_from_user_list": len(ctx.user_exclude_ids),
-                "image_ids_total": len(evaluation.ids),
-                "image_sha256_total": len(evaluation.sha256),
-                "rejected_evaluation_records_without_image": evaluation.without_image,
-                "unknown_evaluation_images": list(evaluation.unknown),
-                "excluded_records": {s: int(excluded[s].sum()) for s in sources},
-                "by_source": a.exclusion_by_source,
-            }
-        ),
+        accounting=_accounting(a, refused, image_rejects, used),
+        exclusion=_exclusion_counts(ctx, a),
     )
     # the plan's rejects: records read twice, then records whose image was refused
     rejects = [*a.dup_rejects, *image_rejects]
     atomic_write_text(wd.plan_rejects, "".join(r.model_dump_json() + "\n" for r in rejects))
     write_json(
         wd.plan_evaluation_images,
-        {"image_ids": sorted(evaluation.ids), "sha256": sorted(evaluation.sha256)},
+        {"image_ids": sorted(a.evaluation.ids), "sha256": sorted(a.evaluation.sha256)},
     )
     write_stage(wd.plan_summary, summary)
     return summary
+
+
+def _draw_split(
+    ctx: BuildContext,
+    split: str,
+    pools: dict[str, np.ndarray],
+    scanned: dict[str, pa.Table],
+    mixing: list[MixingEntry],
+) -> list[tuple[TaskEntry, int, np.ndarray]]:
+    """TiO's mixing rule for one split: per entry ``n = int(p * count)``, the total
+    rounded down, then the records drawn (and repeated for ``p > 1``); appends each
+    entry's row of the mixing table. Returns (entry, repeat, scan rows) groups."""
+    spec, seed = ctx.recipe.splits[split], ctx.recipe.seed
+    counts = [len(pools[e.source]) for e in spec.tasks]
+    raw_n = [int(e.p * c) for e, c in zip(spec.tasks, counts, strict=True)]
+    final_n = _round_down(raw_n, spec.round_total_to)
+    groups: list[tuple[TaskEntry, int, np.ndarray]] = []
+    for entry, count, n0, n in zip(spec.tasks, counts, raw_n, final_n, strict=True):
+        mixing.append(
+            MixingEntry(
+                split=split,
+                source=entry.source,
+                task=entry.task,
+                p=entry.p,
+                count=count,
+                n=n0,
+                n_rounded=n,
+            )
+        )
+        uids = scanned[entry.source].column("uid")
+
+        def keys_of(
+            rows: np.ndarray,
+            repeat: int,
+            entry: TaskEntry = entry,
+            uids: pa.ChunkedArray = uids,
+        ) -> np.ndarray:
+            return _hashes(uids.take(pa.array(rows)), seed, "draw", split, entry, repeat)
+
+        for repeat, chosen in _repetitions(pools[entry.source], n, keys_of):
+            groups.append((entry, repeat, chosen))
+    return groups
+
+
+def _write_split_plan(
+    ctx: BuildContext,
+    split: str,
+    groups: list[tuple[TaskEntry, int, np.ndarray]],
+    scanned: dict[str, pa.Table],
+) -> SplitPlan:
+    """The split's plan table, one row group per shard (a write task reads only its own),
+    and each epoch in shards of its own: the same records, each epoch its own order and
+    draws."""
+    recipe, spec = ctx.recipe, ctx.recipe.splits[split]
+    out = ctx.workdir.plan_table(split)
+    tmp = tmp_path(out)
+    size = recipe.shard.max_samples
+    shards: list[ShardPlan] = []
+    n_rows = 0
+    with pq.ParquetWriter(tmp, PLAN_SCHEMA) as writer:
+        for epoch in range(spec.epochs):
+            parts = [
+                _plan_rows(ctx, split, spec.draw, entry, repeat, chosen, scanned, epoch)
+                for entry, repeat, chosen in groups
+            ]
+            table = pa.concat_tables(parts) if parts else PLAN_SCHEMA.empty_table()
+            table, cuts = _order_and_cut(
+                table, recipe.shard.sample_order, size, recipe.seed, split, epoch
+            )
+            for start, stop in cuts:
+                writer.write_table(table.slice(start, stop - start), row_group_size=size)
+                shards.append(
+                    ShardPlan(
+                        split=split,
+                        index=len(shards),
+                        start=n_rows + start,
+                        stop=n_rows + stop,
+                        epoch=epoch,
+                    )
+                )
+            n_rows += table.num_rows
+    tmp.replace(out)
+    return SplitPlan(
+        planned=n_rows,
+        shards=shards,
+        draw=spec.draw,
+        round_total_to=spec.round_total_to,
+        epochs=spec.epochs,
+    )
+
+
+def _accounting(
+    a: Analysis,
+    refused: dict[str, np.ndarray],
+    image_rejects: list[Reject],
+    used: dict[str, np.ndarray],
+) -> dict[str, SourceAccounting]:
+    """Per source, where its scanned records went (finalize adds the write stage's)."""
+    refused_by_reason: dict[str, Counter[str]] = {s: Counter() for s in a.sources}
+    for r in image_rejects:
+        refused_by_reason[r.source][r.reason] += 1
+    valid, excluded = a.valid, a.excluded
+    return {
+        s: SourceAccounting(
+            records=int(a.scanned[s].num_rows),
+            duplicates=int((~valid[s]).sum()),
+            excluded=int(excluded[s].sum()),
+            image_rejected=dict(sorted(refused_by_reason[s].items())),
+            used=int(used[s].sum()),
+            not_drawn=int((valid[s] & ~excluded[s] & ~refused[s] & ~used[s]).sum()),
+        )
+        for s in a.sources
+    }
+
+
+def _exclusion_counts(ctx: BuildContext, a: Analysis) -> ExclusionCounts:
+    evaluation = a.evaluation
+    return ExclusionCounts.model_validate(
+        {
+            "train_split": ctx.recipe.train_split,
+            "evaluation_splits": a.eval_splits,
+            "image_ids_from_evaluation_splits": evaluation.from_splits,
+            "image_ids_from_rejected_records": evaluation.from_rejected,
+            "image_ids_from_user_list": len(ctx.user_exclude_ids),
+            "image_ids_total": len(evaluation.ids),
+            "image_sha256_total": len(evaluation.sha256),
+            "rejected_evaluation_records_without_image": evaluation.without_image,
+            "unknown_evaluation_images": list(evaluation.unknown),
+            "excluded_records": {s: int(a.excluded[s].sum()) for s in a.sources},
+            "by_source": a.exclusion_by_source,
+        }
+    )
 
 
 class EmptyTrainingSplitError(TioDataError):

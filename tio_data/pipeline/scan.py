@@ -1,6 +1,6 @@
-"""Stage 1, scan: one task per input file. Stream the file through its adapter and
-write the normalized records (Arrow IPC, memory-mappable for random access by the
-write stage), the rejects and the counters.
+"""Stage 1 of 5 (scan, images, plan, write, finalize), scan: one task per input file. Stream
+the file through its adapter and write the normalized records (Arrow IPC, memory-mappable
+for random access by the write stage), the rejects and the counters.
 
 Besides the adapter's own checks, the scan rejects what the plan could not count on:
 a record one of the recipe's tasks for its split cannot render (``dialog_too_short``),
@@ -33,7 +33,7 @@ from tio_data.io.files import tmp_path
 from tio_data.io.readers import Retraction
 from tio_data.io.safe_io import open_regular
 from tio_data.outputs.names import STATS_SUFFIX
-from tio_data.pipeline.context import BuildContext, check_input_size, shown_path
+from tio_data.pipeline.context import BuildContext, ScanTask, check_input_size, shown_path
 from tio_data.pipeline.render import expansions, unrenderable
 from tio_data.pipeline.stages import (
     SCAN_INDEX_SCHEMA,
@@ -256,7 +256,9 @@ def _apply_retractions(
 
 
 def run_scan_task(ctx: BuildContext, index: int) -> int:
-    """Scan one input file; returns the number of records read (for progress)."""
+    """Scan one input file; returns the number of records read (for progress): stream it
+    through its adapter into the index and record tables and the rejects, apply the
+    adapter's retractions, check drift and unknown evaluation images, then publish."""
     task = ctx.scan_tasks[index]
     base = ctx.workdir.scan_base(task.source, task.index)
     records_path, rejects_path, stats_path = scan_paths(base)
@@ -265,84 +267,19 @@ def run_scan_task(ctx: BuildContext, index: int) -> int:
     base.parent.mkdir(parents=True, exist_ok=True)
     recipe = ctx.recipe
     adapter = ctx.adapter(task.source)
-    rctx = ReadContext(
-        sources_root=ctx.sources_root,
-        images_dir=ctx.workdir.images,
-        train_split=recipe.train_split,
-        grounding_parity=recipe.grounding_parity,
-        exif_orientation=recipe.images.exif_orientation,
-        limits=recipe.limits,
-        # Headers only: the image stage decodes each distinct image once, for all the
-        # records (of every source) that show it.
-        prober=ImageProber(
-            max_bytes=recipe.limits.max_image_bytes,
-            max_pixels=recipe.limits.max_image_pixels,
-            decode=False,
-        ),
-    )
-    tasks = _tasks_by_split(ctx, task.source)
+    rctx = _read_context(ctx)
     tally = _Tally(Counter(), set(), Counter(), [], [])
-    retractions: list[Retraction] = []
-    n_records = 0
     index_path = scan_index_path(base)
-    columns: dict[str, list] = {
-        name: [] for name in (*SCAN_INDEX_SCHEMA.names, *SCAN_RECORDS_SCHEMA.names)
-    }
     tmp_records, tmp_rejects = tmp_path(records_path), tmp_path(rejects_path)
     tmp_index = tmp_path(index_path)
-
-    with (
-        pa.OSFile(os.fspath(tmp_index), "wb") as index_sink,
-        pa.ipc.new_file(index_sink, SCAN_INDEX_SCHEMA) as index_writer,
-        pa.OSFile(os.fspath(tmp_records), "wb") as sink,
-        pa.ipc.new_file(sink, SCAN_RECORDS_SCHEMA) as writer,
-        open(tmp_rejects, "w", encoding="utf-8") as rejects_out,
-    ):
-
-        def flush() -> None:
-            if columns["uid"]:
-                for w, schema in ((index_writer, SCAN_INDEX_SCHEMA), (writer, SCAN_RECORDS_SCHEMA)):
-                    batch = {name: columns[name] for name in schema.names}
-                    w.write_batch(pa.record_batch(batch, schema=schema))
-                for values in columns.values():
-                    values.clear()
-
-        for item in adapter.read(task.file, rctx):
-            if isinstance(item, Retraction):
-                retractions.append(item)
-                continue
-            if isinstance(item, RECORD_TYPES):
-                item = _check_renderable(item, tasks.get(item.split, []))
-            if isinstance(item, Reject):
-                tally.add(item, rctx)
-                rejects_out.write(item.model_dump_json() + "\n")
-                continue
-            game, ranges = item
-            columns["uid"].append(game.uid)
-            columns["split"].append(game.split)
-            columns["image_id"].append(game.image.global_id)
-            columns["image_sha256"].append(game.image.sha256)
-            columns["line"].append(game.provenance.line)
-            ref = game.image
-            columns["image_path"].append(ref.path)
-            columns["image_embedded"].append(ref.embedded_sha256)
-            columns["image_format"].append(ref.format)
-            columns["image_mode"].append(ref.mode)
-            columns["image_orientation"].append(ref.orientation)
-            columns["image_width"].append(ref.width)
-            columns["image_height"].append(ref.height)
-            columns["expansions"].append(ranges)
-            columns["record"].append(game.model_dump_json())
-            n_records += 1
-            if len(columns["uid"]) >= _BATCH:
-                flush()
-        flush()
+    n_records, retractions = _stream(
+        ctx, adapter, task, rctx, tally, (tmp_index, tmp_records, tmp_rejects)
+    )
     if retractions:
         with open(tmp_rejects, "a", encoding="utf-8") as rejects_out:
             n_records = _apply_retractions(
                 tmp_index, tmp_records, retractions, tally, rctx, rejects_out
             )
-
     read = n_records + sum(tally.rejected.values())
     _check_drift(task.file.rel, read, tally, recipe.limits)
     _check_unknown_images(tally, recipe.unknown_evaluation_images)
@@ -374,6 +311,95 @@ def run_scan_task(ctx: BuildContext, index: int) -> int:
     write_stage(stats_path, stats)
     mark_done(base)
     return read
+
+
+def _read_context(ctx: BuildContext) -> ReadContext:
+    recipe = ctx.recipe
+    return ReadContext(
+        sources_root=ctx.sources_root,
+        images_dir=ctx.workdir.images,
+        train_split=recipe.train_split,
+        grounding_parity=recipe.grounding_parity,
+        exif_orientation=recipe.images.exif_orientation,
+        limits=recipe.limits,
+        # Headers only: the image stage decodes each distinct image once, for all the
+        # records (of every source) that show it.
+        prober=ImageProber(
+            max_bytes=recipe.limits.max_image_bytes,
+            max_pixels=recipe.limits.max_image_pixels,
+            decode=False,
+        ),
+    )
+
+
+def _stream(
+    ctx: BuildContext,
+    adapter: Adapter,
+    task: ScanTask,
+    rctx: ReadContext,
+    tally: _Tally,
+    tmp: tuple[Path, Path, Path],
+) -> tuple[int, list[Retraction]]:
+    """The adapter's items into the (temporary) index, records and rejects files, in
+    batches; returns the records written and the retractions to apply."""
+    tmp_index, tmp_records, tmp_rejects = tmp
+    tasks = _tasks_by_split(ctx, task.source)
+    retractions: list[Retraction] = []
+    n_records = 0
+    columns: dict[str, list] = {
+        name: [] for name in (*SCAN_INDEX_SCHEMA.names, *SCAN_RECORDS_SCHEMA.names)
+    }
+    with (
+        pa.OSFile(os.fspath(tmp_index), "wb") as index_sink,
+        pa.ipc.new_file(index_sink, SCAN_INDEX_SCHEMA) as index_writer,
+        pa.OSFile(os.fspath(tmp_records), "wb") as sink,
+        pa.ipc.new_file(sink, SCAN_RECORDS_SCHEMA) as writer,
+        open(tmp_rejects, "w", encoding="utf-8") as rejects_out,
+    ):
+
+        def flush() -> None:
+            if columns["uid"]:
+                for w, schema in ((index_writer, SCAN_INDEX_SCHEMA), (writer, SCAN_RECORDS_SCHEMA)):
+                    batch = {name: columns[name] for name in schema.names}
+                    w.write_batch(pa.record_batch(batch, schema=schema))
+                for values in columns.values():
+                    values.clear()
+
+        for item in adapter.read(task.file, rctx):
+            if isinstance(item, Retraction):
+                retractions.append(item)
+                continue
+            if isinstance(item, RECORD_TYPES):
+                item = _check_renderable(item, tasks.get(item.split, []))
+            if isinstance(item, Reject):
+                tally.add(item, rctx)
+                rejects_out.write(item.model_dump_json() + "\n")
+                continue
+            _add_row(columns, *item)
+            n_records += 1
+            if len(columns["uid"]) >= _BATCH:
+                flush()
+        flush()
+    return n_records, retractions
+
+
+def _add_row(columns: dict[str, list], game: Record, ranges: str) -> None:
+    """One record's row of the index and records tables."""
+    ref = game.image
+    columns["uid"].append(game.uid)
+    columns["split"].append(game.split)
+    columns["image_id"].append(ref.global_id)
+    columns["image_sha256"].append(ref.sha256)
+    columns["line"].append(game.provenance.line)
+    columns["image_path"].append(ref.path)
+    columns["image_embedded"].append(ref.embedded_sha256)
+    columns["image_format"].append(ref.format)
+    columns["image_mode"].append(ref.mode)
+    columns["image_orientation"].append(ref.orientation)
+    columns["image_width"].append(ref.width)
+    columns["image_height"].append(ref.height)
+    columns["expansions"].append(ranges)
+    columns["record"].append(game.model_dump_json())
 
 
 def _check_renderable(record: Record, tasks: list[_SplitTask]) -> tuple[Record, str] | Reject:
