@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 
 from tio_data.cli import app
 from tio_data.config.recipe import Recipe, load_recipe
-from tio_data.outputs.plan_report import PlanReport
+from tio_data.outputs.dry_plan_report import PlanReport
 from tio_data.pipeline import EmptyTrainingSplitError, run_build
 from tio_data.prompts import TASKS
 

@@ -21,7 +21,7 @@ from tio_data import __version__
 from tio_data.errors import TioDataError
 
 if TYPE_CHECKING:
-    from tio_data.outputs.plan_report import PlanReport
+    from tio_data.outputs.dry_plan_report import PlanReport
     from tio_data.pipeline.options import BuildOptions
 
 app = typer.Typer(

@@ -351,7 +351,7 @@ def ref_split(ref: object) -> str | None:
 
 
 @dataclass(frozen=True)
-class SplitPlan:
+class RefSplitTasks:
     """Which scan task reads which ref: one task per split found, and the task that
     rejects the refs without a known split (the first evaluation split, if any)."""
 
@@ -359,7 +359,7 @@ class SplitPlan:
     stray: str
 
     @classmethod
-    def of(cls, refs: Iterable[object]) -> SplitPlan:
+    def of(cls, refs: Iterable[object]) -> RefSplitTasks:
         found = sorted({s for s in map(ref_split, refs) if s is not None})
         if not found:
             return cls((TRAIN,), TRAIN)
@@ -577,7 +577,7 @@ class RefCocoAdapter(Adapter):
             )
         rel = self.rel(path)
         try:
-            plan = SplitPlan.of(load_refs(path))
+            plan = RefSplitTasks.of(load_refs(path))
         except RefsUnreadableError:
             return [InputFile(TRAIN, path, rel, UNREADABLE)]  # read() gives its reject
         return [InputFile(split, path, rel, REFER) for split in plan.splits]
@@ -601,7 +601,7 @@ class RefCocoAdapter(Adapter):
             detail = "the refs file could not be loaded when the source was listed"
             yield self.reject(f, "file_unreadable", detail, row=0, split_known=False)
             return
-        plan = SplitPlan.of(refs)
+        plan = RefSplitTasks.of(refs)
         mine = [(i, ref) for i, ref in enumerate(refs) if plan.task_of(ref) == f.split]
         del refs  # only this task's refs are kept
         coco = read_coco_tables(

@@ -28,7 +28,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from tio_data import __version__
-from tio_data.outputs.plan_report import (
+from tio_data.outputs.dry_plan_report import (
     PlanReport,
     RecipeRef,
     SampleCount,

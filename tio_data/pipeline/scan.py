@@ -91,7 +91,7 @@ UNKNOWN_SPLIT = "unknown"
 
 
 @dataclass
-class _Tally:
+class _ScanTally:
     """What a scan task counts besides its records."""
 
     rejected: Counter[str]
@@ -131,7 +131,7 @@ def unknown_image_entry(reject: Reject) -> str:
     return f"{reject.file}{position}{record}, split {split}: {reject.reason}"
 
 
-def _check_unknown_images(tally: _Tally, policy: str) -> None:
+def _check_unknown_images(tally: _ScanTally, policy: str) -> None:
     """Stop the build at the first rejected evaluation record whose image is unknown,
     unless the recipe says ``unknown_evaluation_images: warn``: its image, which may be
     in another source's training records, cannot be kept out of training."""
@@ -232,7 +232,7 @@ def _apply_retractions(
     index_tmp: Path,
     records_tmp: Path,
     retractions: list[Retraction],
-    tally: _Tally,
+    tally: _ScanTally,
     rctx: ReadContext,
     rejects_out,
 ) -> int:
@@ -268,7 +268,7 @@ def run_scan_task(ctx: BuildContext, index: int) -> int:
     recipe = ctx.recipe
     adapter = ctx.adapter(task.source)
     rctx = _read_context(ctx)
-    tally = _Tally(Counter(), set(), Counter(), [], [])
+    tally = _ScanTally(Counter(), set(), Counter(), [], [])
     index_path = scan_index_path(base)
     tmp_records, tmp_rejects = tmp_path(records_path), tmp_path(rejects_path)
     tmp_index = tmp_path(index_path)
@@ -337,7 +337,7 @@ def _stream(
     adapter: Adapter,
     task: ScanTask,
     rctx: ReadContext,
-    tally: _Tally,
+    tally: _ScanTally,
     tmp: tuple[Path, Path, Path],
 ) -> tuple[int, list[Retraction]]:
     """The adapter's items into the (temporary) index, records and rejects files, in
@@ -421,7 +421,7 @@ def _check_renderable(record: Record, tasks: list[_SplitTask]) -> tuple[Record, 
     return record, json.dumps(draws, sort_keys=True, separators=(",", ":"))
 
 
-def _check_drift(file: str, read: int, tally: _Tally, limits) -> None:
+def _check_drift(file: str, read: int, tally: _ScanTally, limits) -> None:
     invalid = tally.rejected.get("record_invalid", 0)
     if invalid >= limits.min_invalid_records and invalid > limits.max_invalid_share * read:
         examples = "; ".join(tally.invalid_examples)

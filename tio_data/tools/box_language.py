@@ -129,7 +129,7 @@ def format_info(fmt: BoxFormat) -> BoxFormatInfo:
 
 
 @dataclass
-class _Tally:
+class _BoxTally:
     boxes: int = 0
     from_target_box: int = 0
     samples_with_boxes: int = 0
@@ -179,7 +179,7 @@ def rewrite_text(
 
 
 def rewrite_sample(
-    sample: dict[str, Any], fmt: BoxFormat, tally: _Tally, *, where: str
+    sample: dict[str, Any], fmt: BoxFormat, tally: _BoxTally, *, where: str
 ) -> dict[str, Any]:
     """A sample's JSON with its boxes in ``fmt``'s language (module docstring)."""
     image = sample["image"]
@@ -270,7 +270,7 @@ def _export_shard(
     fmt: BoxFormat,
     *,
     grouped: bool,
-    tally: _Tally,
+    tally: _BoxTally,
     bar: tqdm,
 ) -> _ShardResult:
     """Read one source shard (checking it is the bytes its manifest says) and write its
@@ -523,7 +523,7 @@ def _write_export(
 ) -> dict[str, Any]:
     """Every file of the export under ``stage`` (the names ``files``); its manifest."""
     grouped = source.get("storage") == "grouped"
-    tally = _Tally()
+    tally = _BoxTally()
     infos: list[ShardInfo] = []
     written: list[str] = []
     with tqdm(

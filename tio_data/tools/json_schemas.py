@@ -17,9 +17,9 @@ from tio_data.core.schema import (
     Reject,
     Sample,
 )
+from tio_data.outputs.dry_plan_report import PlanReport
 from tio_data.outputs.export_manifest import ExportManifest
 from tio_data.outputs.manifest import Manifest
-from tio_data.outputs.plan_report import PlanReport
 
 # "record" is the union of every record kind, discriminated by ``kind``.
 EXPORTED: dict[str, TypeAdapter[Any]] = {
