@@ -21,7 +21,6 @@ import random
 import re
 import shutil
 import subprocess
-import sys
 import tarfile
 import threading
 import time
@@ -31,6 +30,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from cli_runs import cli_build
 from PIL import Image, ImageOps
 
 from tio_data.demo import hostile as h
@@ -62,32 +62,9 @@ def hostile_recipe(tmp: Path, text: str | None = None) -> Path:
 
 
 def tio_build(recipe: Path, sources: Path, out: Path, timeout: float = BUILD_TIMEOUT):
-    """The real CLI in a subprocess; exit 0 or 2, no traceback, an exit 2 is one error line."""
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "tio_data.cli",
-            "build",
-            "--recipe",
-            str(recipe),
-            "--sources",
-            str(sources),
-            "--out",
-            str(out),
-            "--no-progress",
-        ],
-        capture_output=True,
-        text=True,
-        cwd=REPO,
-        timeout=timeout,
-    )
-    assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
-    assert proc.returncode in (0, 2), (proc.returncode, proc.stderr[-3000:])
-    if proc.returncode == 2:
-        lines = [line for line in proc.stderr.splitlines() if line.strip()]
-        assert lines and lines[0].startswith("error:"), proc.stderr[-3000:]
-    return proc
+    """The real CLI in a subprocess (tests/cli_runs.py): exit 0 or 2, no traceback, an
+    exit 2 is one error line."""
+    return cli_build(recipe, sources, out, workers=None, timeout=timeout).proc
 
 
 def error_text(proc: subprocess.CompletedProcess[str]) -> str:

@@ -35,7 +35,7 @@ import json
 import os
 import stat
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -129,16 +129,7 @@ def decode_sample(item: dict[str, Any], *, resize: Size = None) -> dict[str, Any
         raise LoaderError(
             f"{_where(item)}: an image group: expand it first (tio_data.outputs.shard_reader)"
         )
-    size = _size(resize)
-    image = _decode_image(item, sample["image"])
-    frame = image.size
-    return {
-        "__key__": item.get("__key__"),
-        "__url__": item.get("__url__"),
-        "image": _resized(image, size),
-        "json": sample,
-        "box": _box(sample, frame, size),
-    }
+    return _decoded(item, sample, resize, box=lambda frame, size: _box(sample, frame, size))
 
 
 def decode_group(item: dict[str, Any], *, resize: Size = None) -> dict[str, Any]:
@@ -147,15 +138,31 @@ def decode_group(item: dict[str, Any], *, resize: Size = None) -> dict[str, Any]
     group = _json(item)
     if "samples" not in group:
         raise LoaderError(f"{_where(item)}: not an image group")
+    return _decoded(
+        item,
+        group,
+        resize,
+        boxes=lambda frame, size: [_box(s, frame, size) for s in group["samples"]],
+    )
+
+
+def _decoded(
+    item: dict[str, Any],
+    value: dict[str, Any],
+    resize: Size,
+    **boxes: Callable[[tuple[int, int], tuple[int, int] | None], Any],
+) -> dict[str, Any]:
+    """The loader item of a sample or an image group: its image decoded (and resized),
+    its JSON, and its box field(s) (``box`` or ``boxes``) in the image's final frame."""
     size = _size(resize)
-    image = _decode_image(item, group["image"])
+    image = _decode_image(item, value["image"])
     frame = image.size
     return {
         "__key__": item.get("__key__"),
         "__url__": item.get("__url__"),
         "image": _resized(image, size),
-        "json": group,
-        "boxes": [_box(s, frame, size) for s in group["samples"]],
+        "json": value,
+        **{name: make(frame, size) for name, make in boxes.items()},
     }
 
 
