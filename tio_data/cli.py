@@ -21,7 +21,8 @@ from tio_data import __version__
 from tio_data.errors import TioDataError
 
 if TYPE_CHECKING:
-    from tio_data.outputs.plan_report import PlanReport
+    from tio_data.outputs.dry_plan_report import PlanReport
+    from tio_data.pipeline.options import BuildOptions
 
 app = typer.Typer(
     help="Build TiO's interactive-visual-grounding corpus as validated WebDataset shards.\n\n"
@@ -201,33 +202,33 @@ def build(
 
     Example: tio-data build --recipe recipes/ivg.yaml --sources demo/sources --out s3://bucket/ivg
     """
-    from tio_data.pipeline import run_build
+    from tio_data.pipeline import BuildOptions, run_build
     from tio_data.pipeline.object_store import local_out
 
     start = time.monotonic()
     folder = _run(lambda: local_out(out))
-    options: dict[str, Any] = {  # what a build into a folder and into a store share
-        "workers": workers or default_workers(),
-        "executor": _executor_kind(executor),
-        "ray_address": ray_address,
-        "seed": seed,
-        "exclude_images": exclude_images,
-        "keep_work": keep_work,
-        "overwrite": overwrite,
-        "progress": progress,
-        "tokenizer": tokenizer,
-        "unknown_evaluation_images": _unknown_images_policy(strict_leakage),
-    }
+    options = BuildOptions(  # what a build into a folder and into a store share
+        workers=workers or default_workers(),
+        executor=_executor_kind(executor),
+        ray_address=ray_address,
+        seed=seed,
+        exclude_images=exclude_images,
+        keep_work=keep_work,
+        overwrite=overwrite,
+        progress=progress,
+        tokenizer=tokenizer,
+        unknown_evaluation_images=_unknown_images_policy(strict_leakage),
+    )
     if folder is None:
         _build_to_url(
             recipe,
             sources,
             out,
+            options,
             start=start,
             staging=staging,
             keep_staging=keep_staging,
             storage_options=storage_options,
-            **options,
         )
         return
     if staging is not None or keep_staging or storage_options is not None:
@@ -236,7 +237,7 @@ def build(
             f"object store --out (s3://...), not the folder {out}"
         )
         raise typer.Exit(2)
-    result = _run(lambda: run_build(recipe, sources, folder, **options))
+    result = _run(lambda: run_build(recipe, sources, folder, options))
     if result.skipped:
         console.print(f"{plain(out)} already holds this build; nothing to do.")
     print_summary(result.manifest)
@@ -252,10 +253,12 @@ def _build_to_url(
     recipe: Path,
     sources: Path,
     url: str,
+    options: BuildOptions,
     *,
     start: float,
+    staging: Path | None,
+    keep_staging: bool,
     storage_options: str | None,
-    **options: Any,
 ) -> None:
     """``build`` into an object store (:mod:`tio_data.pipeline.object_store`), with its report."""
     from tio_data.pipeline.object_store import build_to_url, parse_storage_options
@@ -265,8 +268,10 @@ def _build_to_url(
             recipe,
             sources,
             url,
+            options,
+            staging=staging,
+            keep_staging=keep_staging,
             storage_options=parse_storage_options(storage_options),
-            **options,
         )
     )
     if result.skipped:
@@ -326,23 +331,19 @@ def plan(
 
     Example: tio-data plan --recipe recipes/ivg.yaml --sources demo/sources --json
     """
+    from tio_data.pipeline import BuildOptions
     from tio_data.pipeline.dry_plan import run_plan
 
     start = time.monotonic()
-    report = _run(
-        lambda: run_plan(
-            recipe,
-            sources,
-            out=out,
-            workers=workers,
-            seed=seed,
-            exclude_images=exclude_images,
-            overwrite=overwrite,
-            progress=progress,
-            decode=decode,
-            unknown_evaluation_images=_unknown_images_policy(strict_leakage),
-        )
+    options = BuildOptions(
+        workers=workers,
+        seed=seed,
+        exclude_images=exclude_images,
+        overwrite=overwrite,
+        progress=progress,
+        unknown_evaluation_images=_unknown_images_policy(strict_leakage),
     )
+    report = _run(lambda: run_plan(recipe, sources, options, out=out, decode=decode))
     if as_json:
         typer.echo(report.model_dump_json(indent=2))
         return
@@ -479,7 +480,7 @@ def demo(
 
     Example: tio-data demo --directory demo --scale 3 --recipe full
     """
-    from tio_data.config.recipe import load_recipe
+    from tio_data.adapters import load_checked_recipe
     from tio_data.demo import write_demo_sources
     from tio_data.pipeline import run_build
     from tio_data.tools.validate import validate_build
@@ -490,7 +491,7 @@ def demo(
     made = _run(lambda: write_demo_sources(sources, scale))
     console.print(f"demo sources: {made.files} files, {made.images} images in {plain(sources)}")
     demo_recipe = directory / "recipe.yaml"
-    base = _run(lambda: load_recipe(recipe))
+    base = _run(lambda: load_checked_recipe(recipe))
     demo_recipe.write_text(
         f"# written by tio-data demo: {recipe.resolve()} in shards of {shard_samples}\n"
         f"version: 1\nname: {base.name}\nextends: {json.dumps(str(recipe.resolve()))}\n"

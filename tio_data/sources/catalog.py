@@ -18,7 +18,8 @@ from typing import Annotated, Any, Literal
 import yaml
 from pydantic import Field, ValidationError, model_validator
 
-from tio_data.config.recipe import SourceSpec, _Strict
+from tio_data.config.recipe import SourceSpec
+from tio_data.core.models import FrozenModel
 from tio_data.errors import TioDataError
 from tio_data.io.safe_io import FileTooLargeError, NotRegularFileError, read_regular
 
@@ -34,7 +35,7 @@ class CatalogError(TioDataError, ValueError):
     """A catalog file that cannot be used; the message names the file and the problem."""
 
 
-class HttpOrigin(_Strict):
+class HttpOrigin(FrozenModel):
     """A file on an HTTP(S) server: the URLs are tried in order (the first is the
     publisher's, the others mirrors or web-archive copies)."""
 
@@ -42,7 +43,7 @@ class HttpOrigin(_Strict):
     urls: list[str] = Field(min_length=1)
 
 
-class HubOrigin(_Strict):
+class HubOrigin(FrozenModel):
     """Files of a Hugging Face hub repository at a revision."""
 
     type: Literal["hub"]
@@ -56,7 +57,7 @@ class HubOrigin(_Strict):
     files: str = Field(description="a path or glob in the repository, e.g. data/*.parquet")
 
 
-class BucketOrigin(_Strict):
+class BucketOrigin(FrozenModel):
     """Single objects of a public bucket, one per image id (OpenImages)."""
 
     type: Literal["bucket"]
@@ -65,7 +66,7 @@ class BucketOrigin(_Strict):
     anonymous: bool = True
 
 
-class ManualOrigin(_Strict):
+class ManualOrigin(FrozenModel):
     """Nothing a program can fetch unattended (a Google Drive page, a login, a conversion):
     the instruction says what to do; ``sources check`` confirms the result."""
 
@@ -79,7 +80,7 @@ Origin = Annotated[
 ]
 
 
-class Archive(_Strict):
+class Archive(FrozenModel):
     format: Literal["zip", "tar", "tar.gz"]
     provides: list[str] = Field(
         min_length=1,
@@ -88,7 +89,7 @@ class Archive(_Strict):
     )
 
 
-class Entry(_Strict):
+class Entry(FrozenModel):
     """One published file (or set of files) and what it provides on disk."""
 
     id: str
@@ -141,7 +142,7 @@ class Entry(_Strict):
         return self.bytes if self.bytes is not None else self.approx_bytes
 
 
-class Source(_Strict):
+class Source(FrozenModel):
     """A dataset as the catalog knows it, and which recipe sources it serves."""
 
     title: str
@@ -176,7 +177,7 @@ class Source(_Strict):
         return True
 
 
-class Catalog(_Strict):
+class Catalog(FrozenModel):
     """``catalog.yaml``: sources by name, entries by id (``schemas/catalog.schema.json``)."""
 
     version: Literal[1] = 1

@@ -11,11 +11,12 @@ from __future__ import annotations
 
 from pydantic import Field
 
-from tio_data.config.recipe import Recipe, SourceSpec, _Strict
+from tio_data.config.recipe import Recipe, SourceSpec
+from tio_data.core.models import FrozenModel
 from tio_data.sources.catalog import Catalog, Entry
 
 
-class ListedEntry(_Strict):
+class ListedEntry(FrozenModel):
     id: str
     path: str = Field(description="where it goes, relative to the sources folder")
     layout: str
@@ -30,7 +31,7 @@ class ListedEntry(_Strict):
     licence: str | None
 
 
-class ListedSource(_Strict):
+class ListedSource(FrozenModel):
     source: str = Field(description="the recipe's name (or the catalog's, without a recipe)")
     catalog_source: str | None
     title: str | None
@@ -44,7 +45,7 @@ class ListedSource(_Strict):
     notes: str | None
 
 
-class SourcesListing(_Strict):
+class SourcesListing(FrozenModel):
     """``tio-data sources list --json``."""
 
     recipe: str | None

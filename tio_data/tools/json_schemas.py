@@ -17,9 +17,9 @@ from tio_data.core.schema import (
     Reject,
     Sample,
 )
+from tio_data.outputs.dry_plan_report import PlanReport
 from tio_data.outputs.export_manifest import ExportManifest
 from tio_data.outputs.manifest import Manifest
-from tio_data.outputs.plan_report import PlanReport
 from tio_data.sources.catalog import Catalog
 from tio_data.sources.check_report import CheckReport
 from tio_data.sources.listing import SourcesListing
