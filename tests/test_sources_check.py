@@ -239,3 +239,36 @@ def test_write_lock_records_the_checked_files_and_a_later_check_sees_a_change(
     changed = runner.invoke(app, [*args, "--strict"])
     assert changed.exit_code == 1
     assert "changed since sources.lock.json" in changed.output
+
+
+def test_a_v7_class_list_beside_v6_box_files_is_said(demo_sources: Path, tmp_path: Path) -> None:
+    text = resolve_recipe_path("full").read_text()
+    recipe_path = tmp_path / "v7.yaml"
+    recipe_path.write_text(
+        text.replace(
+            "    adapter: openimages\n    path: openimages\n",
+            "    adapter: openimages\n    path: variants/openimages-v7\n    images: openimages\n",
+        )
+    )
+    report = check_sources(load_recipe(recipe_path), demo_sources, load_catalog())
+    found = [p for p in _problems(report) if p[2].startswith("class list is V7, file names V6")]
+    assert found and found[0][0] == "warning" and report.ok
+
+
+def test_a_user_catalog_changes_what_check_compares(demo_sources: Path, tmp_path: Path) -> None:
+    root = _copy(demo_sources, tmp_path / "own-release")
+    (root / "DEMO.md").unlink()
+    size = (root / "openimages" / "class-descriptions-boxable.csv").stat().st_size
+    user = tmp_path / "ours.yaml"
+    user.write_text(
+        "entries:\n  - id: openimages/class-descriptions-boxable.csv\n"
+        f"    bytes: {size}\n    sha256: null\n    seen_at: [our release]\n"
+    )
+    runner = CliRunner()
+    args = ["sources", "check", "--recipe", "full", "--sources", str(root), "--json"]
+    published = CheckReport.model_validate_json(runner.invoke(app, args).output)
+    merged = runner.invoke(app, [*args, "--catalog", str(user)])
+    ours = CheckReport.model_validate_json(merged.output)
+    path = "openimages/class-descriptions-boxable.csv"
+    assert [p for p in _problems(published) if p[1] == path]
+    assert not [p for p in _problems(ours) if p[1] == path]
