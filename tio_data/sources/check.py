@@ -37,7 +37,6 @@ from typing import Literal
 
 from tio_data.adapters import get_adapter
 from tio_data.adapters.base import (
-    ARCHIVE_FOLDERS,
     Adapter,
     InputFile,
     ReadContext,
@@ -53,6 +52,8 @@ from tio_data.sources import lock as lockfile
 from tio_data.sources.catalog import Catalog, Entry
 from tio_data.sources.check_report import CheckReport, FileCheck, Finding, Level, SourceCheck
 from tio_data.sources.file_format import format_problem
+from tio_data.sources.layout_mistakes import layout_mistakes, missing_entries, missing_fix
+from tio_data.sources.tree_paths import SourcesTree
 
 SAMPLE_RECORDS = 16
 """Records read per sampled input file by default."""
@@ -73,6 +74,7 @@ class _Checker:
         self.catalog = catalog
         self.deep = deep
         self.strict = strict
+        self.tree_paths = SourcesTree(root, catalog)
         self.demo = (root / "DEMO.md").is_file()
         self.lock = lockfile.load(root)
         self.has_lock = (root / lockfile.LOCK_NAME).is_file()
@@ -82,40 +84,6 @@ class _Checker:
         self.seen_files: dict[Path, FileCheck] = {}
 
     # -------------------------------------------------------------- paths
-
-    def rel(self, path: Path) -> str:
-        try:
-            return path.relative_to(self.root).as_posix()
-        except ValueError:
-            return str(path)
-
-    def rebased(self, spec: SourceSpec, cat_source: str | None, path: str) -> str:
-        """A catalog path (under a source's default folder) under the recipe's folders:
-        the source's own under ``path``, an image entry's under ``images``."""
-        if cat_source is None:
-            return path
-        default = self.catalog.sources[cat_source].folder.rstrip("/") + "/"
-        if path.startswith(default):
-            return spec.path.rstrip("/") + "/" + path[len(default) :]
-        return path
-
-    def image_rebased(self, adapter: Adapter, entry: Entry, path: str | None = None) -> str:
-        """An image entry's path (its own ``path`` by default) under the recipe source's
-        image folder (``images``) instead of the image source's default folder."""
-        path = entry.path if path is None else path
-        folder = self.catalog.sources[entry.source].folder.rstrip("/") + "/"
-        if path.startswith(folder):
-            return self.rel(adapter.image_root) + "/" + path[len(folder) :]
-        return path
-
-    def entry_path(
-        self, spec: SourceSpec, adapter: Adapter, cat_name: str | None, entry: Entry, path: str
-    ) -> str:
-        """A path of ``entry`` in this tree: the source's own under the recipe's ``path``,
-        an image entry's under the recipe's ``images``."""
-        if entry.source == cat_name:
-            return self.rebased(spec, cat_name, path)
-        return self.image_rebased(adapter, entry, path)
 
     def hash(self, path: Path) -> str:
         if path not in self.hashed:
@@ -133,7 +101,7 @@ class _Checker:
     ) -> FileCheck:
         if path in self.seen_files:
             return self.seen_files[path]
-        rel = self.rel(path)
+        rel = self.tree_paths.rel(path)
         published_bytes = None if entry is None or entry.archive else entry.bytes
         published_sha = None if entry is None or entry.archive else entry.sha256
         if role == "archive" and entry is not None:
@@ -232,7 +200,7 @@ class _Checker:
             findings.append(Finding(level="error", path=None, problem=str(exc)))
             return self._result(name, spec, cat_name, findings)
         mistakes: list[Finding] = []
-        self._layout_mistakes(spec, adapter, cat_name, mistakes)
+        layout_mistakes(self.tree_paths, spec, adapter, cat_name, mistakes)
         for m in mistakes:
             self.tree.setdefault((m.path, m.problem), m)
         try:
@@ -243,12 +211,12 @@ class _Checker:
                     level="error",
                     path=spec.path,
                     problem=str(exc),
-                    fix=self._missing_fix(spec, adapter, cat_name),
+                    fix=missing_fix(self.tree_paths, spec, adapter, cat_name),
                 )
             )
             return self._result(name, spec, cat_name, findings, adapter=adapter)
         files = self._inputs(spec, adapter, cat_name, inputs, findings)
-        self._missing_entries(spec, cat_name, findings)
+        missing_entries(self.tree_paths, spec, cat_name, findings)
         sampled = self._sample(adapter, inputs, findings)
         return self._result(
             name,
@@ -312,7 +280,7 @@ class _Checker:
         inputs: list[InputFile],
         findings: list[Finding],
     ) -> list[FileCheck]:
-        by_path = self._entries_by_path(spec, adapter, cat_name)
+        by_path = self.tree_paths.entries_by_path(spec, adapter, cat_name)
         out: list[FileCheck] = []
         done: set[Path] = set()
         for f in inputs:
@@ -320,191 +288,14 @@ class _Checker:
                 if path in done:
                     continue
                 done.add(path)
-                entry = by_path.get(self.rel(path))
+                entry = by_path.get(self.tree_paths.rel(path))
                 out.append(self.file(path, role, entry, findings))  # type: ignore[arg-type]
         if self.deep:  # the archives kept beside what they extracted
-            for rel, entry in sorted(self._archives(spec, adapter, cat_name).items()):
+            for rel, entry in sorted(self.tree_paths.archives(spec, adapter, cat_name).items()):
                 path = self.root / rel
                 if path.is_file() and path not in done:
                     out.append(self.file(path, "archive", entry, findings))
         return out
-
-    def _entries_by_path(
-        self, spec: SourceSpec, adapter: Adapter, cat_name: str | None
-    ) -> dict[str, Entry]:
-        found: dict[str, Entry] = {}
-        if cat_name is None:
-            return found
-        for entry in self.catalog.entries_of(cat_name):
-            for p in entry.provided:
-                found[self.rebased(spec, cat_name, p)] = entry
-        return found
-
-    def _archives(
-        self, spec: SourceSpec, adapter: Adapter, cat_name: str | None
-    ) -> dict[str, Entry]:
-        """Archive entries of the source and of its images: rebased path -> entry."""
-        out: dict[str, Entry] = {}
-        if cat_name is None:
-            return out
-        for entry in self.catalog.entries_of(cat_name):
-            if entry.archive is not None:
-                out[self.rebased(spec, cat_name, entry.path)] = entry
-        for image_id in self.catalog.sources[cat_name].images:
-            entry = self.catalog.entry(image_id)
-            if entry.archive is not None:
-                out[self.image_rebased(adapter, entry)] = entry
-        return out
-
-    # -------------------------------------------------------------- diagnoses
-
-    def _layout_mistakes(
-        self, spec: SourceSpec, adapter: Adapter, cat_name: str | None, findings: list[Finding]
-    ) -> None:
-        self._unextracted(spec, adapter, cat_name, findings)
-        self._too_deep(adapter, findings)
-        if spec.adapter == "refcoco":
-            self._refs_split_by(adapter, findings)
-        if spec.adapter == "openimages":
-            self._class_list_version(adapter, findings)
-
-    def _unextracted(
-        self, spec: SourceSpec, adapter: Adapter, cat_name: str | None, findings: list[Finding]
-    ) -> None:
-        """An archive on disk whose content is not: say to extract it, and where."""
-        for rel, entry in sorted(self._archives(spec, adapter, cat_name).items()):
-            archive = self.root / rel
-            if not archive.is_file() or entry.archive is None:
-                continue
-            missing = []
-            for p in entry.archive.provides:
-                there = self.root / self.entry_path(spec, adapter, cat_name, entry, p)
-                name = there.name
-                if name in ARCHIVE_FOLDERS:
-                    there = adapter.folder_base(name, there.parent) / name
-                if not there.exists():
-                    missing.append(self.rel(there) + ("/" if p.endswith("/") else ""))
-            base = archive.parent
-            if missing:
-                findings.append(
-                    Finding(
-                        level="error",
-                        path=rel,
-                        problem=f"{archive.name} is not extracted ({', '.join(missing)} missing)",
-                        fix=f"unzip it in {self.rel(base)}/: cd {self.rel(base)} && "
-                        f"unzip {archive.name}",
-                    )
-                )
-
-    def _too_deep(self, adapter: Adapter, findings: list[Finding]) -> None:
-        """``X/X/`` where ``X/`` was expected: an archive extracted into a folder of its
-        own name."""
-        bases = [b for b, _ in adapter.documented_bases()]
-        for base in dict.fromkeys((*bases, adapter.root, self.root)):
-            for name in sorted(ARCHIVE_FOLDERS):
-                outer = base / name
-                inner = outer / name
-                if inner.is_dir():
-                    findings.append(
-                        Finding(
-                            level="error",
-                            path=self.rel(inner) + "/",
-                            problem="images one level too deep: "
-                            f"found {self.rel(inner)}/, expected its files in {self.rel(outer)}/",
-                            fix=f"mv {self.rel(inner)}/* {self.rel(outer)}/ && rmdir "
-                            f"{self.rel(inner)}",
-                        )
-                    )
-
-    def _refs_split_by(self, adapter: Adapter, findings: list[Finding]) -> None:
-        want = adapter.options.get("split_by")
-        if want in (None, "auto") or not adapter.root.is_dir():
-            return
-        present = sorted(p.name[len("refs(") : -len(").p")] for p in adapter.root.glob("refs(*).p"))
-        if present and want not in present:
-            have = ", ".join(f"refs({p}).p" for p in present)
-            findings.append(
-                Finding(
-                    level="error",
-                    path=self.rel(adapter.root),
-                    problem=f"{have} present, recipe asks for {want} (options.split_by)",
-                    fix=f"set options.split_by: {present[0]} (or auto), or add refs({want}).p "
-                    "from the refer release",
-                )
-            )
-
-    def _class_list_version(self, adapter: Adapter, findings: list[Finding]) -> None:
-        root = adapter.root
-        v7 = (root / "oidv7-class-descriptions-boxable.csv").is_file()
-        v6_boxes = (root / "oidv6-train-annotations-bbox.csv").is_file() or (
-            root / "train-annotations-bbox.csv"
-        ).is_file()
-        if v7 and v6_boxes and not (root / "class-descriptions-boxable.csv").is_file():
-            findings.append(
-                Finding(
-                    level="warning",
-                    path=self.rel(root / "oidv7-class-descriptions-boxable.csv"),
-                    problem="class list is V7, file names V6: the category names are V7's "
-                    "disambiguated ones (e.g. 'Ball (Object)'), not the V6 names TiO drew from",
-                    fix="for TiO's names put V6's class-descriptions-boxable.csv there instead",
-                )
-            )
-
-    def _missing_entries(
-        self, spec: SourceSpec, cat_name: str | None, findings: list[Finding]
-    ) -> None:
-        """The files of the catalog layout found (the one with most of its files on disk)
-        that are not there, each with where it is published. A warning: whether the
-        build needs it is the split check's to say (see :func:`_split_findings`)."""
-        if cat_name is None:
-            return
-        by_layout: dict[str, tuple[int, list[tuple[str, Entry]]]] = {}
-        for layout in self.catalog.layouts_of(cat_name):
-            present, missing = 0, []
-            for entry in self.catalog.entries_of(cat_name, layout):
-                for p in entry.provided:
-                    rel = self.rebased(spec, cat_name, p)
-                    there = self.root / rel
-                    name = there.name
-                    if name in ARCHIVE_FOLDERS and not there.exists():
-                        there = there.parent.parent / name  # unzipped beside images/
-                    if there.exists():
-                        present += 1
-                    else:
-                        missing.append((rel, entry))
-            by_layout[layout] = (present, missing)
-        if not by_layout:
-            return
-        present, missing = max(by_layout.values(), key=lambda v: v[0])
-        if present == 0:
-            return
-        for rel, entry in missing:
-            findings.append(
-                Finding(
-                    level="warning",
-                    path=rel,
-                    problem=f"missing ({entry.id} of the catalog)",
-                    fix=describe_origin(entry),
-                )
-            )
-
-    def _missing_fix(self, spec: SourceSpec, adapter: Adapter, cat_name: str | None) -> str | None:
-        """What to get for a source whose files are missing: its default layout's entries
-        (and images) that are not on disk, each with where it is published."""
-        if cat_name is None:
-            return None
-        source = self.catalog.sources[cat_name]
-        wanted = self.catalog.entries_of(cat_name, source.default_layout)
-        wanted += [self.catalog.entry(i) for i in source.images]
-        steps = []
-        for entry in wanted:
-            if entry.source != cat_name:
-                continue  # an image entry: the sample of records says what is missing
-            provided = [self.rebased(spec, cat_name, p) for p in entry.provided]
-            if all((self.root / p).exists() for p in provided):
-                continue
-            steps.append(f"{', '.join(provided)}: {describe_origin(entry)}")
-        return "; ".join(steps) or None
 
     # -------------------------------------------------------------- records sample
 
@@ -569,10 +360,10 @@ class _Checker:
             findings.append(
                 Finding(
                     level="error",
-                    path=self.rel(adapter.image_root),
+                    path=self.tree_paths.rel(adapter.image_root),
                     problem=f"{missing} of {images} images of the "
                     f"{'records' if self.deep else 'sampled records'} are missing or unreadable "
-                    f"(image folder {self.rel(adapter.image_root)}/)",
+                    f"(image folder {self.tree_paths.rel(adapter.image_root)}/)",
                     fix=self._image_fix(adapter),
                 )
             )
@@ -581,7 +372,7 @@ class _Checker:
     def _image_fix(self, adapter: Adapter) -> str:
         """The tree problems under the image folder (what explains missing images), else
         where the images are published."""
-        folder = self.rel(adapter.image_root)
+        folder = self.tree_paths.rel(adapter.image_root)
         known = [p for p, _ in self.tree if p is not None and p.startswith(folder + "/")]
         if known:
             return f"see the problems of {', '.join(sorted(set(known)))} below"
@@ -614,22 +405,6 @@ def _size(path: Path) -> int:
         return path.stat().st_size
     except OSError:
         return 0
-
-
-def describe_origin(entry: Entry) -> str:
-    """Where an entry is published, in one phrase (for a fix)."""
-    o = entry.origin
-    size = f" ({entry.size_hint:,} bytes)" if entry.size_hint else ""
-    if o.type == "http":
-        name = o.urls[0].rsplit("/", 1)[-1]
-        unzip = f", then unzip {name}" if entry.archive else ""
-        return f"download {o.urls[0]}{size}{unzip}"
-    if o.type == "hub":
-        rev = f"@{o.revision}" if o.revision else ""
-        return f"hub {o.repo_type} {o.repo}{rev}: {o.files}{size}"
-    if o.type == "bucket":
-        return f"s3://{o.bucket}/{o.key} (only the images the recipe uses)"
-    return f"by hand: {o.instruction}"
 
 
 def check_sources(
