@@ -373,7 +373,14 @@ class _Checker:
         """The tree problems under the image folder (what explains missing images), else
         where the images are published."""
         folder = self.tree_paths.rel(adapter.image_root)
-        known = [p for p, _ in self.tree if p is not None and p.startswith(folder + "/")]
+        names = {n for _, group in adapter.documented_bases() for n in group}
+        known = [
+            p
+            for p, _ in self.tree
+            if p is not None
+            and p.startswith(folder + "/")
+            and any(part in names or part.removesuffix(".zip") in names for part in p.split("/"))
+        ]
         if known:
             return f"see the problems of {', '.join(sorted(set(known)))} below"
         return (
