@@ -272,3 +272,18 @@ def test_a_user_catalog_changes_what_check_compares(demo_sources: Path, tmp_path
     path = "openimages/class-descriptions-boxable.csv"
     assert [p for p in _problems(published) if p[1] == path]
     assert not [p for p in _problems(ours) if p[1] == path]
+
+
+def test_big_side_files_are_not_read_for_the_sample(
+    demo_sources: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import tio_data.sources.check as check
+
+    monkeypatch.setattr(check, "SAMPLE_MAX_BYTES", 1000)  # the demo's instances.json is more
+    report = check_sources(FULL, demo_sources, load_catalog())
+    by_name = {s.source: s for s in report.sources}
+    refcoco = by_name["refcoco"]
+    assert refcoco.records_sampled == 0
+    assert any(f.problem.startswith("records not sampled") for f in refcoco.findings)
+    assert by_name["llava_detail_23k"].records_sampled > 0  # the smallest file, no side file
+    assert report.ok

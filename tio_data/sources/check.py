@@ -306,10 +306,7 @@ class _Checker:
         with ``deep``), read through the adapter with image headers only."""
         firsts = [f for f in inputs if f.part == 0]
         if not self.deep:
-            by_size = sorted(firsts, key=lambda f: _size(f.path))
-            firsts = [
-                f for i, f in enumerate(by_size) if i == 0 or _size(f.path) <= SAMPLE_MAX_BYTES
-            ]
+            firsts = self._sampled_files(adapter, firsts, findings)
         records = images = found = 0
         rejected: Counter[str] = Counter()
         limits = self.recipe.limits
@@ -368,6 +365,31 @@ class _Checker:
                 )
             )
         return records, images, found, rejected
+
+    def _sampled_files(
+        self, adapter: Adapter, firsts: list[InputFile], findings: list[Finding]
+    ) -> list[InputFile]:
+        """The files a default check samples: those of at most :data:`SAMPLE_MAX_BYTES`
+        and the smallest (a big streamed document yields its first records at once),
+        unless reading its first record means reading big side files (RefCOCO's
+        ``instances.json``): then none, said, and ``--deep`` reads them."""
+        by_size = sorted(firsts, key=lambda f: _size(f.path))
+        chosen = []
+        for i, f in enumerate(by_size):
+            sides = sum(_size(p) for p in adapter.side_files(f))
+            if sides <= SAMPLE_MAX_BYTES and (i == 0 or _size(f.path) <= SAMPLE_MAX_BYTES):
+                chosen.append(f)
+        if firsts and not chosen:
+            findings.append(
+                Finding(
+                    level="info",
+                    path=by_size[0].rel,
+                    problem="records not sampled: reading one means reading side files of "
+                    f"more than {SAMPLE_MAX_BYTES >> 20} MiB",
+                    fix="tio-data sources check --deep reads every record",
+                )
+            )
+        return chosen
 
     def _image_fix(self, adapter: Adapter) -> str:
         """The tree problems under the image folder (what explains missing images), else
