@@ -14,11 +14,14 @@ from pathlib import Path
 import pytest
 from cli_runs import trimmed_recipe
 
+from tio_data.config.recipe import load_recipe
 from tio_data.io.files import sha256_file
 from tio_data.io.readers import iter_arrow_rows, saved_dataset_files
 from tio_data.pipeline import run_build
 from tio_data.pipeline.dry_plan import run_plan
 from tio_data.sources import lock as lockfile
+from tio_data.sources.catalog import load_catalog
+from tio_data.sources.check import check_sources
 from tio_data.sources.lock import SourcesLock
 from tio_data.tools.validate import validate_build
 
@@ -112,6 +115,9 @@ def test_a_save_to_disk_folder_builds_and_validates(demo_sources: Path, tmp_path
     (tree / "coco").symlink_to(demo_sources / "coco")
     _save_to_disk(demo_sources / "variants" / "guesswhat-hub", tree / "guesswhat")
     recipe = trimmed_recipe(tmp_path, "guesswhat")
+    checked = check_sources(load_recipe(recipe), tree, load_catalog())
+    assert checked.ok and not [f for s in checked.sources for f in s.findings], checked
+    assert checked.sources[0].records_sampled > 0
     result = run_build(recipe, tree, tmp_path / "out", progress=False)
     inputs = [i["file"] for i in result.manifest["inputs"]]
     assert "guesswhat/train/data-00000-of-00001.arrow" in inputs

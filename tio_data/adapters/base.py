@@ -55,22 +55,13 @@ from tio_data.io.readers import (
 )
 from tio_data.io.safe_io import UnsafePathError, confine
 
-ARCHIVE_FOLDERS = frozenset(
-    {
-        "train2014",  # COCO's train2014.zip, val2014.zip, train2017.zip
-        "val2014",
-        "train2017",
-        "VisualDialog_val2018",  # VisDial's own image zips
-        "VisualDialog_test2018",
-        "train",  # OpenImages' image folders, {split}/{ImageID}.jpg
-        "validation",
-        "test",
-    }
-)
-"""The top folders of the official image archives: an adapter finds each under its
-documented place, or at the source folder or the sources root where unzipping puts it
+COCO_FOLDERS = frozenset({"train2014", "val2014", "train2017"})  # COCO's image zips
+OPENIMAGES_FOLDERS = frozenset({"train", "validation", "test"})  # {split}/{ImageID}.jpg
+VISDIAL_FOLDERS = frozenset({"VisualDialog_val2018", "VisualDialog_test2018"})  # its own zips
+ARCHIVE_FOLDERS = COCO_FOLDERS | OPENIMAGES_FOLDERS | VISDIAL_FOLDERS
+"""The top folders of the official image archives: an adapter finds each of its own
+(:attr:`Adapter.archive_names`) under its documented place, or where unzipping puts it
 (:meth:`Adapter.folder_base`)."""
-VISDIAL_FOLDERS = frozenset({"VisualDialog_val2018", "VisualDialog_test2018"})
 
 
 def _relative(root: Path, path: Path) -> str:
@@ -304,6 +295,8 @@ class Adapter(ABC):
     kind: ClassVar[RecordKind]  # the record kind it produces (what its tasks render)
     info: ClassVar[SourceInfo]  # its tasks, image collections, citation, paper row
     default_images: ClassVar[str | None] = None  # image root relative to --sources
+    # the official archives' top folders its image paths start with (ARCHIVE_FOLDERS)
+    archive_names: ClassVar[frozenset[str]] = frozenset()
 
     def __init__(self, source: str, spec: SourceSpec, sources_root: Path) -> None:
         self.source = source  # the recipe's name for it, e.g. "guesswhat"
@@ -367,27 +360,33 @@ class Adapter(ABC):
         (:meth:`folder_base`)."""
         base = self.image_root if under is None else under
         first = relative.split("/", 1)[0]
-        if first in ARCHIVE_FOLDERS:
+        if first in self.archive_names:
             base = self.folder_base(first, base)
         return confine(base, relative, self._real_roots, roots_resolved=True)
 
     def folder_base(self, name: str, documented: Path) -> Path:
         """Where the archive folder ``name`` is: under ``documented`` (the README's place),
-        else at the source folder, else at the sources root (where an official archive
-        unpacks when unzipped there: ``visdial/VisualDialog_val2018/``, ``train2014/``);
-        ``documented`` when it is nowhere. One stat per folder per adapter."""
+        else where its archive unpacks when unzipped at the top (:meth:`folder_fallbacks`:
+        ``train2014/`` at the sources root); ``documented`` when it is nowhere. One stat
+        per folder per adapter."""
         key = (name, documented)
         cache = self.__dict__.setdefault("_folder_bases", {})
         if key not in cache:
-            candidates = (documented, self.root, self.sources_root)
+            candidates = (documented, *self.folder_fallbacks(name))
             cache[key] = next((c for c in candidates if (c / name).is_dir()), documented)
         return cache[key]
+
+    def folder_fallbacks(self, name: str) -> tuple[Path, ...]:
+        """Where else the archive folder ``name`` may be: the sources root (an image
+        collection's zip unzipped there). Not the source folder, whose own subfolders
+        (a ``save_to_disk`` folder's ``train/``) are no image folders."""
+        return (self.sources_root,)
 
     def documented_bases(self) -> tuple[tuple[Path, frozenset[str]], ...]:
         """The folders this adapter's archive folders are documented under, each with the
         archive folders it holds: the image folder, COCO's and OpenImages' (VisDial adds
         its own-images folder)."""
-        return ((self.image_root, ARCHIVE_FOLDERS - VISDIAL_FOLDERS),)
+        return ((self.image_root, self.archive_names),)
 
     def archive_folders(self) -> list[tuple[str, str]]:
         """(documented, used) of every archive folder found, relative to the sources root:
@@ -412,7 +411,8 @@ class Adapter(ABC):
         """A missing image folder is a set-up mistake, not bad records: fail before reading.
         An archive folder unpacked at the source folder or the sources root stands in."""
         moved = any(
-            self.folder_base(name, self.image_root) != self.image_root for name in ARCHIVE_FOLDERS
+            self.folder_base(name, self.image_root) != self.image_root
+            for name in self.archive_names
         )
         if not self.image_root.is_dir() and not moved:
             raise SourceNotFoundError(

@@ -81,6 +81,7 @@ import numpy as np
 
 from tio_data.adapters import register
 from tio_data.adapters.base import (
+    COCO_FOLDERS,
     Adapter,
     ImagePeek,
     InputFile,
@@ -148,6 +149,7 @@ class CocoInstancesAdapter(Adapter):
         paper_rows={},  # not in TiO's mixture: an extra source of existence questions
     )
     default_images = "coco"
+    archive_names = COCO_FOLDERS
 
     @classmethod
     def option_defaults(cls) -> dict[str, Any]:

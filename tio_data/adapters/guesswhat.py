@@ -24,6 +24,7 @@ from typing import Any
 
 from tio_data.adapters import register
 from tio_data.adapters.base import (
+    COCO_FOLDERS,
     JSON_LINES_PART_MIB,
     SPLIT_ALIASES,
     Adapter,
@@ -79,6 +80,7 @@ class GuessWhatAdapter(Adapter):
         cites_images=(COCO,),
     )
     default_images = "coco"
+    archive_names = COCO_FOLDERS
 
     @classmethod
     def option_defaults(cls) -> dict[str, Any]:

@@ -33,6 +33,7 @@ import pyarrow as pa
 from tio_data.adapters import register
 from tio_data.adapters.base import (
     JSON_LINES_PART_MIB,
+    OPENIMAGES_FOLDERS,
     SPLIT_ALIASES,
     Adapter,
     ImagePeek,
@@ -84,6 +85,7 @@ class InvigAdapter(Adapter):
         cites_images=(OPENIMAGES,),
     )
     default_images = "openimages"
+    archive_names = OPENIMAGES_FOLDERS
 
     @classmethod
     def option_defaults(cls) -> dict[str, Any]:

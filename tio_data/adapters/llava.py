@@ -56,6 +56,7 @@ from typing import Any
 
 from tio_data.adapters import register
 from tio_data.adapters.base import (
+    COCO_FOLDERS,
     Adapter,
     ImagePeek,
     InputFile,
@@ -141,6 +142,7 @@ class LlavaAdapter(Adapter):
         cites_images=(COCO,),
     )
     default_images = "coco"
+    archive_names = COCO_FOLDERS
 
     @classmethod
     def option_defaults(cls) -> dict[str, Any]:

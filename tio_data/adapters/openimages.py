@@ -89,6 +89,7 @@ import polars as pl
 
 from tio_data.adapters import register
 from tio_data.adapters.base import (
+    OPENIMAGES_FOLDERS,
     Adapter,
     ImagePeek,
     InputFile,
@@ -458,6 +459,7 @@ class OpenImagesAdapter(Adapter):
         paper_rows={"openimages": PaperRow("OpenImages", "VG", 28_000, 28_000)},
     )
     default_images = "openimages"
+    archive_names = OPENIMAGES_FOLDERS
 
     @classmethod
     def option_defaults(cls) -> dict[str, Any]:

@@ -73,6 +73,7 @@ from typing import Any, BinaryIO, ClassVar
 
 from tio_data.adapters import register
 from tio_data.adapters.base import (
+    COCO_FOLDERS,
     SPLIT_ALIASES,
     Adapter,
     ImagePeek,
@@ -524,6 +525,7 @@ class RefCocoAdapter(Adapter):
         },
     )
     default_images = "coco"
+    archive_names = COCO_FOLDERS
 
     @classmethod
     def option_defaults(cls) -> dict[str, Any]:

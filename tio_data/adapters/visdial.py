@@ -142,6 +142,7 @@ class VisDialAdapter(Adapter):
         cites_images=(COCO,),
     )
     default_images = "coco"  # the train images; val/test images: option own_images
+    archive_names = frozenset(_COCO_FOLDERS) | VISDIAL_FOLDERS
 
     @classmethod
     def option_defaults(cls) -> dict[str, Any]:
@@ -153,6 +154,11 @@ class VisDialAdapter(Adapter):
     def documented_bases(self) -> tuple[tuple[Path, frozenset[str]], ...]:
         coco = frozenset(_COCO_FOLDERS)
         return ((self.image_root, coco), (self.own_image_root, VISDIAL_FOLDERS))
+
+    def folder_fallbacks(self, name: str) -> tuple[Path, ...]:
+        """VisDial's own image zips unzipped at the source folder (where the JSON files
+        are): ``visdial/VisualDialog_val2018/``."""
+        return (self.root,) if name in VISDIAL_FOLDERS else (self.sources_root,)
 
     @property
     def own_image_root(self) -> Path:
