@@ -53,6 +53,7 @@ def test_the_wheel_ships_every_recipe(wheel: tuple[Path, str]) -> None:
     names = set(zipfile.ZipFile(whl).namelist())
     for name in bundled_recipe_names():
         assert f"tio_data/recipes/{name}.yaml" in names
+    assert "tio_data/sources/catalog.yaml" in names  # tio-data sources reads it
 
 
 def test_building_the_wheel_gives_no_setuptools_warning(wheel: tuple[Path, str]) -> None:
