@@ -1,14 +1,6 @@
 """Small file helpers: canonical JSON, atomic writes (temporary name, fsync, rename) and
-the temporary names themselves.
-
-A temporary is named ``.{name}.tmp-{host}-{pid}-{random}``: the host, the process id and
-eight random hex digits drawn once per process. Two writers of one output therefore never
-share a temporary, even on a shared filesystem: a Ray task retried on another node (or in
-a new worker process on the same node) while the attempt it replaces is still running, or
-two hosts whose processes have the same pid. Within a process the name of a given output
-is stable, so a writer may compute it twice. Whatever killed writers leave under these
-names is recognised by :func:`temporary_target` whoever wrote it, and deleted at the start
-of the next build (:mod:`tio_data.pipeline.outdir`).
+the temporary names themselves, so that a killed writer never leaves a file that looks
+complete and two writers never share a temporary.
 """
 
 from __future__ import annotations
@@ -34,7 +26,16 @@ _writer_tag: tuple[int, str] | None = None  # (pid, tag) of this process
 
 def writer_tag() -> str:
     """``{host}-{pid}-{random}``: what makes this process's temporary names its own. Drawn
-    once per process (a forked child, whose pid differs, draws its own)."""
+    once per process (a forked child, whose pid differs, draws its own).
+
+    A temporary is named ``.{name}.tmp-{host}-{pid}-{random}``, so two writers of one
+    output never share a temporary, even on a shared filesystem: a Ray task retried on
+    another node (or in a new worker process on the same node) while the attempt it
+    replaces is still running, or two hosts whose processes have the same pid. Within a
+    process the name of a given output is stable, so a writer may compute it twice.
+    Whatever killed writers leave under these names is recognised by
+    :func:`temporary_target` and deleted at the start of the next build
+    (:mod:`tio_data.pipeline.outdir`)."""
     global _writer_tag
     pid = os.getpid()
     if _writer_tag is None or _writer_tag[0] != pid:

@@ -1,28 +1,9 @@
-"""The JPEG codecs of the re-encode path: Pillow (always there) and simplejpeg.
+"""The JPEG codecs of the re-encode path: Pillow (always there) and simplejpeg, the faster
+one chosen by ``auto`` (README, "Images", has the measurements).
 
-Both wrap libjpeg-turbo; what differs is the overhead around it and how a complaint of the
-library is reported. :mod:`tio_data.core.images` owns the rules (verification, colour
-conversion, orientation, resize); this module only decodes and encodes.
-
-* **Choice.** ``auto`` is the first of :data:`PREFERENCE` that is installed, the order
-  measured by ``benchmarks/bench_codecs.py`` (README, 'Images'; CPU time, photo-like
-  images): simplejpeg decodes in 0.77-0.84x Pillow's time (full) and 0.75-0.91x (scaled
-  for 512 px), encodes in the same time, and the whole re-encode to 512 px takes
-  0.94-0.97x Pillow's (the resize, Pillow's for both, is the largest part). Pillow is the
-  fallback. PyTurboJPEG was measured too (within 3% of simplejpeg) and is not a backend: it
-  needs the system's libturbojpeg, and its 2.x releases need libjpeg-turbo 3, which Debian
-  12 does not have.
-* **Verdicts stay Pillow's.** simplejpeg decodes with ``strict=True``: any warning of
-  libjpeg-turbo (corrupt entropy data, extraneous bytes, premature end) is a complaint, and
-  :func:`decode_rgb` then returns None so that the caller decodes the image with Pillow,
-  whose verdict and pixels count. Pillow ignores libjpeg's warnings (it refuses truncated
-  files and fatal errors only), so simplejpeg complains about many files Pillow accepts
-  (458 of 1,080 damaged files in ``benchmarks/verify_damage.py``) and never accepts one
-  Pillow refuses (0 of 1,080): the set of images a build refuses does not depend on the
-  codec.
-* **Encoding** is baseline, 4:2:0 chroma subsampling, the accurate integer DCT, the standard
-  Huffman tables, no EXIF or ICC: Pillow's defaults, asked of simplejpeg explicitly (its own
-  defaults are 4:4:4 and the fast DCT).
+Both wrap libjpeg-turbo. :mod:`tio_data.core.images` owns the rules (verification, colour
+conversion, orientation, resize); this module only decodes and encodes, and a complaint
+of simplejpeg hands the image back to Pillow, whose verdict counts.
 """
 
 from __future__ import annotations
@@ -37,7 +18,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, features
 
-PREFERENCE = ("simplejpeg", "pillow")  # auto's order, measured (see the module docstring)
+PREFERENCE = ("simplejpeg", "pillow")  # auto's order, measured (README, "Images")
 CODECS = frozenset(PREFERENCE)
 
 
@@ -106,7 +87,13 @@ def decode_rgb(
     None whenever the codec cannot vouch for the result: any complaint of libjpeg-turbo, a
     header that disagrees with the scan's size, a colour space it should not convert, or a
     scale other than the one asked. The caller then decodes with Pillow, whose verdict
-    counts. Only ``simplejpeg`` decodes here; Pillow's decode is :mod:`tio_data.core.images`'."""
+    counts. Only ``simplejpeg`` decodes here; Pillow's decode is :mod:`tio_data.core.images`'.
+
+    simplejpeg decodes with ``strict=True``: any warning of libjpeg-turbo (corrupt entropy
+    data, extraneous bytes, premature end) is a complaint. Pillow ignores those warnings
+    (it refuses truncated files and fatal errors only), so simplejpeg complains about many
+    files Pillow accepts and never accepts one Pillow refuses: the set of images a build
+    refuses does not depend on the codec."""
     if name != "simplejpeg":
         raise ValueError(f"decode_rgb is simplejpeg's fast path, not {name!r}'s")
     import simplejpeg
@@ -126,7 +113,9 @@ def decode_rgb(
 
 def encode(name: str, rgb: Image.Image, quality: int) -> bytes:
     """A baseline 4:2:0 JPEG of the 8-bit RGB image ``rgb`` at ``quality``, nothing but
-    pixels (no EXIF, so no orientation flag; no ICC profile)."""
+    pixels (no EXIF, so no orientation flag; no ICC profile). The accurate integer DCT and
+    the standard Huffman tables: Pillow's defaults, asked of simplejpeg explicitly (its own
+    defaults are 4:4:4 and the fast DCT)."""
     if rgb.mode != "RGB":
         raise ValueError(f"encode expects an RGB image, got {rgb.mode}")
     if name == "pillow":

@@ -1,34 +1,9 @@
 """Streaming the records of one big JSON document (VisDial, LLaVA, cc_sbu_align, COCO
 ``instances.json``): never ``json.load`` of a file of hundreds of MB.
 
-:func:`iter_json_items` yields the items of the array found at a path of the document
-(ijson's prefix syntax: ``"item"`` for a top-level list, ``"data.dialogs.item"``,
-``"annotations.item"``; a path without ``item``, e.g. ``"split"``, yields the one value
-there), one at a time, with their 0-based index; memory is bounded by one item plus one
-read. Like the line readers it never raises on bad records: a path that is not a regular
-file, a document that is cut short or whose structure is broken ends the stream with one
-:class:`BadJsonItem` at the index of the first item it could not read. One bad item is
-that item's reject only, and the rest of the document is read:
-
-* more than ``max_item_bytes`` bytes: ``record_too_large``, never held whole nor parsed;
-* not JSON (including ``NaN``/``Infinity``), or nested deeper than :data:`MAX_DEPTH`:
-  ``json_malformed``; not UTF-8: ``utf8_invalid`` (as the line readers say);
-* an integer outside int64 or a number that is not a finite double (``1e400``):
-  ``number_out_of_range``; a lone surrogate escape (``"\\ud800"``): ``text_invalid``
-  (such a string cannot be written to a shard). Such an item keeps its parsed value in
-  :attr:`BadJsonItem.value`, so that an adapter can still tell which image it was on.
-
-A document that holds no array at a path that ends in ``item`` (``annotations`` is an
-object or a string, or missing) is a schema drift, not bad data: once the document has
-been read to its end, :class:`~tio_data.errors.InputDriftError` is raised naming the path
-(every adapter reads arrays that its layout requires).
-
-How (no parser of the whole document): a byte-level splitter finds the byte span of each
-item, with compiled regexes over 1 MiB reads (time linear in the document, a string cut by
-a read resumes where it stopped), tracking brackets only inside an item; each item is then
-parsed by the standard library's ``json`` (C speed). ijson was used before: its C backend
-stops the whole document at one big number, and the event stream built into Python objects
-was the parse's main cost.
+:func:`iter_json_items` yields the items of an array one at a time, with their index,
+and like the line readers never raises on bad records: a bad item is a
+:class:`BadJsonItem` (its reject), and the rest of the document is read.
 """
 
 from __future__ import annotations
@@ -116,7 +91,26 @@ def iter_json_items(
     """The items of the array at ``prefix`` of the JSON document at ``path`` (or of the
     arrays at several prefixes, in document order, in one pass: :attr:`JsonItem.prefix`
     says which; a bad item's ``row`` is the index in the array being read). ``name``: how
-    an :class:`InputDriftError` names the file (default: its name)."""
+    an :class:`InputDriftError` names the file (default: its name).
+
+    ``prefix`` is in ijson's syntax: ``"item"`` for a top-level list,
+    ``"data.dialogs.item"``, ``"annotations.item"``; a path without ``item`` (``"split"``)
+    yields the one value there. Memory is bounded by one item plus one read. A path that is
+    not a regular file, or a document cut short or whose structure is broken, ends the
+    stream with one :class:`BadJsonItem` at the first item that could not be read. One bad
+    item is that item's reject only, and the rest of the document is read:
+
+    * more than ``max_item_bytes`` bytes: ``record_too_large``, never held whole nor parsed;
+    * not JSON (including ``NaN``/``Infinity``), or nested deeper than :data:`MAX_DEPTH`:
+      ``json_malformed``; not UTF-8: ``utf8_invalid`` (as the line readers say);
+    * an integer outside int64 or a number that is not a finite double (``1e400``):
+      ``number_out_of_range``; a lone surrogate escape (``"\\ud800"``): ``text_invalid``
+      (such a string cannot be written to a shard). Such an item keeps its parsed value in
+      :attr:`BadJsonItem.value`, so that an adapter can still tell which image it was on.
+
+    A document that holds no array at a prefix ending in ``item`` (``annotations`` is an
+    object, a string, or missing) is a schema drift, not bad data: once the document has
+    been read to its end, :class:`~tio_data.errors.InputDriftError` names the path."""
     prefixes = (prefix,) if isinstance(prefix, str) else tuple(prefix)
     try:
         fh = open_regular(path)
@@ -217,7 +211,7 @@ _CHECKED = json.JSONDecoder(parse_int=_int64, parse_float=_finite, parse_constan
 
 
 def _parsed(span: _Span, index: int) -> JsonItem | BadJsonItem:
-    """One item's value, or its reject (the reasons in the module docstring)."""
+    """One item's value, or its reject (the reasons in :func:`iter_json_items`)."""
 
     def bad(reason: str, detail: str, value: Any = None) -> BadJsonItem:
         detail = f"item {index}: {detail}"
@@ -399,7 +393,11 @@ class _Frame:
 class _Splitter:
     """The spans of the wanted items, found by walking the document's structure along the
     wanted paths (keys, colons, commas and brackets there) and skipping every other value
-    whole; see the module docstring."""
+    whole. Compiled regexes over 1 MiB reads (time linear in the document; a string cut by
+    a read resumes where it stopped) find each item's byte span, tracking brackets only
+    inside an item; each item is then parsed by the standard library's ``json`` (C speed).
+    ijson was used before: its C backend stops the whole document at one big number, and
+    the event stream built into Python objects was the parse's main cost."""
 
     def __init__(self, buf: _Buffer, prefixes: tuple[str, ...], limit: int) -> None:
         self.buf, self.limit = buf, limit

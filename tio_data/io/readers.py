@@ -1,22 +1,9 @@
-"""Streaming readers for source files, with positions, that never raise on bad input.
-
-Each reader yields either a parsed item with its position or a :class:`BadItem` saying
-what went wrong where; the adapter turns a bad item into a reject. Whatever the input,
-memory stays bounded: by one line (``max_line_bytes``) plus one chunk for JSON lines, by
-one batch for parquet, never by the file's size.
-
-The rules every reader obeys:
-
-* Only regular files are read (:func:`tio_data.io.safe_io.open_regular`): a directory, FIFO,
-  device or socket is one ``file_unreadable`` item, and a FIFO is never waited on.
-* A record larger than the limit is ``record_too_large`` and skipped without being parsed
-  (nor held whole in memory), so one huge line cannot exhaust the build's memory.
-* A detail never contains bytes of the file: it may end up in ``rejects.jsonl``.
-* gzip input is checked member by member (CRC32 and length in each member's trailer). A
-  member's lines are yielded as they are decompressed, before its trailer is reached, so a
-  member that then fails its check is followed by a :class:`Retraction` of the lines
-  already yielded from it: the consumer must turn the records it took from them into
-  rejects. The rest of the file after a failed member is never read.
+"""Streaming readers for source files (JSON lines, gzip, parquet), with positions, that
+never raise on bad input: each yields a parsed item or a :class:`BadItem` saying what
+went wrong where, for the adapter to turn into a reject. Memory stays bounded by one line
+or one batch, never by the file's size: only regular files are read, a record over the
+limit is ``record_too_large`` and skipped unparsed, and a gzip member that fails its
+check retracts the lines already yielded from it (:class:`Retraction`).
 """
 
 from __future__ import annotations

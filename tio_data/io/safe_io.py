@@ -1,19 +1,8 @@
-"""Reading what records point at, safely: one place for the rules every read obeys.
-
-* A path taken from a record is resolved (``..`` and symlinks included) and must stay under
-  one of the allowed roots (the sources root, or an image folder the recipe names);
-  otherwise :class:`UnsafePathError` (reject reason ``path_outside_sources``). A record's
-  path must be relative: an absolute one is refused the same way.
-* Only regular files are opened. The file is opened non-blocking and checked with
-  ``fstat`` *after* opening, so a FIFO is never waited on (opening a FIFO for reading
-  blocks until a writer appears) and a file swapped for a FIFO between a check and the
-  open cannot hang the build. Directories, devices (``/dev/zero``) and sockets are refused
-  with :class:`NotRegularFileError`.
-* A size limit is checked before reading (``fstat``) and while reading (the file may grow),
-  so memory stays bounded by the limit.
-
-Nothing here puts file bytes into an error message: a detail may end up in
-``rejects.jsonl``, and a path pointing at a secret must not leak its contents there.
+"""Reading what records point at, safely: one place for the rules every read obeys. A
+record's path must stay under an allowed root (:func:`confine`), only regular files are
+opened (:func:`open_regular`: never a FIFO, device or directory), and a size limit bounds
+memory. No error message holds file bytes: a detail may end up in ``rejects.jsonl``, and
+a path pointing at a secret must not leak its contents there.
 """
 
 from __future__ import annotations
@@ -95,6 +84,10 @@ def confine(
 def open_regular(path: Path, *, max_bytes: int | None = None) -> BinaryIO:
     """Open ``path`` for binary reading if it is a regular file (never blocks on a FIFO).
 
+    The file is opened non-blocking and checked with ``fstat`` *after* opening, so a FIFO
+    is never waited on (opening one for reading blocks until a writer appears) and a file
+    swapped for a FIFO between a check and the open cannot hang the build.
+
     Raises :class:`FileNotFoundError`, :class:`NotRegularFileError`,
     :class:`FileTooLargeError` (when ``max_bytes`` is given and the file is larger), or
     another :class:`OSError` (permission, I/O).
@@ -114,7 +107,8 @@ def open_regular(path: Path, *, max_bytes: int | None = None) -> BinaryIO:
 
 
 def read_regular(path: Path, *, max_bytes: int) -> bytes:
-    """The whole content of a regular file of at most ``max_bytes`` bytes."""
+    """The whole content of a regular file of at most ``max_bytes`` bytes: the limit is
+    checked before reading (``fstat``) and while reading (the file may grow)."""
     with open_regular(path, max_bytes=max_bytes) as fh:
         data = fh.read(max_bytes + 1)
     if len(data) > max_bytes:  # it grew after the fstat

@@ -1,9 +1,6 @@
-"""Deterministic WebDataset tar shards.
-
-Each sample is ``{key}.jpg`` + ``{key}.json`` with the same fields in every sample.
-Tar headers are fixed (mtime, owner, mode), so the same samples give the same bytes on
-any machine. A shard is streamed to a temporary name and renamed into place only when
-complete: a crash never leaves a ``.tar`` that looks finished.
+"""Deterministic WebDataset tar shards: ``{key}.jpg`` + ``{key}.json`` per sample, fixed tar
+headers (the same samples give the same bytes on any machine), streamed to a temporary
+name and renamed into place only when complete.
 """
 
 from __future__ import annotations
