@@ -1,30 +1,12 @@
-"""The box codec: every box conversion and TiO's location tokens, in one place.
+"""The box codec: every box conversion, TiO's location tokens and the other models' box
+languages, in one place (the only module with box arithmetic).
 
-Conventions (units in the names, always):
-
-* ``pixel xyxy``      ``(x1, y1, x2, y2)`` in pixels, upper-left and bottom-right corners.
-  This is the one internal convention; every source box is converted to it on entry.
-* ``coco xywh``       ``[x, y, w, h]`` in pixels (COCO, GuessWhat?!, RefCOCO).
-* ``normalized xyxy`` ``(x1, y1, x2, y2)`` divided by the image width/height, in [0, 1].
-* ``openimages``      ``XMin, XMax, YMin, YMax`` normalized (note the order).
-* ``bins``            four ints in ``0..NUM_BINS-1``; written as location tokens
-  ``"<bin_a> <bin_b> <bin_c> <bin_d>"`` (TiO prompt spec §1).
-
-Encoding follows TiO exactly: normalize, clip to ``[0.001, 0.999]``, then
-``int(round(v * (NUM_BINS - 1)))`` (half-to-even, like NumPy). Decoding uses the exact
-inverse of that encoder (``bin / (NUM_BINS - 1)``, the centre of the bin), so that
-decode→encode is the identity on every bin the encoder can write (1..998: the clip keeps it
-off 0 and 999, which decode→encode maps to 1 and 998); TiO's own decoder divides by
-``NUM_BINS`` instead and is available as ``decoder="tio"`` for reading TiO-style outputs.
-
-Coordinates are real numbers: ``int`` (not ``bool``), ``float`` and NumPy integer/floating
-scalars (anything :class:`numbers.Real` but bools). A string (``"12.5"``), a bool, ``None``
-or a nested list is ``box_malformed`` in every conversion, so a source whose boxes drift
-to another type is rejected instead of being parsed by accident.
-
-EXIF orientation (:func:`orient_box`, :func:`oriented_size`) maps a pixel xyxy box on the
-image as stored to the same region of the image as displayed (what
-``PIL.ImageOps.exif_transpose`` produces), because the shards store displayed pixels.
+Units are in the names: ``pixel xyxy`` (corners in pixels: the one internal convention,
+every source box is converted to it on entry), ``coco xywh``, ``normalized xyxy`` (in
+[0, 1]), ``openimages`` (``XMin, XMax, YMin, YMax``, normalized) and ``bins`` (four ints
+in ``0..NUM_BINS-1``, TiO's ``<bin_N>`` tokens). A coordinate that is not a real number
+(a string, a bool, None) is ``box_malformed``, so a source whose boxes drift to another
+type is rejected instead of being parsed by accident.
 """
 
 from __future__ import annotations

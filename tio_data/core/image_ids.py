@@ -2,20 +2,8 @@
 
 The same photo reaches the corpus through several sources (a COCO image through
 GuessWhat?!, RefCOCO, VisDial and LLaVA), so leakage control compares images by one
-canonical id. Every adapter and the user's exclusion list go through
-:func:`global_image_id` / :func:`parse_global_id`; an id that does not have the form of
-its image source is an error (reject reason ``image_id_malformed``), never used verbatim.
-
-Forms (the canonical spelling on the right):
-
-* ``coco``:         a non-negative integer, with or without leading zeros -> ``coco.527572``
-                    (COCO 2014 and 2017 share ids: one photo, one id)
-* ``openimages``:   16 hexadecimal digits, any case -> ``openimages.0cebb6e70884dc6d``
-* ``visdial``:      a non-negative integer (VisDial's own val2018/test2018 images)
-* ``cc_sbu_align``: a non-negative integer (the file name's stem)
-
-The source prefix is matched case-insensitively (``COCO.12`` is ``coco.12``) and must be
-the image source the caller expects.
+canonical id. An id that does not have the form of its image source is
+``image_id_malformed``, never used verbatim.
 """
 
 from __future__ import annotations
@@ -55,7 +43,18 @@ IMAGE_SOURCES: dict[str, Callable[[str], str]] = {
 
 def global_image_id(image_source: str, raw: object) -> str:
     """The canonical global id of ``raw`` (an int, a bare id string, or an already
-    prefixed id) for images of ``image_source``. Raises :class:`ImageIdError`."""
+    prefixed id) for images of ``image_source``. Raises :class:`ImageIdError`.
+
+    Forms (the canonical spelling on the right):
+
+    * ``coco``: a non-negative integer, leading zeros or not -> ``coco.527572`` (COCO 2014
+      and 2017 share ids: one photo, one id);
+    * ``openimages``: 16 hexadecimal digits, any case -> ``openimages.0cebb6e70884dc6d``;
+    * ``visdial``: a non-negative integer (VisDial's own val2018/test2018 images);
+    * ``cc_sbu_align``: a non-negative integer (the file name's stem).
+
+    The prefix is matched case-insensitively (``COCO.12`` is ``coco.12``) and must be the
+    image source the caller expects."""
     normalize = IMAGE_SOURCES[image_source]  # a KeyError here is a bug in the caller
     if isinstance(raw, bool) or not isinstance(raw, int | str):
         raise ImageIdError(f"an image id must be an integer or a string, got {type(raw).__name__}")

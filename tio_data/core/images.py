@@ -1,39 +1,10 @@
 """Images: read safely, identified by their bytes, verified once, stored as JPEG.
 
-* **Reading** goes through :mod:`tio_data.io.safe_io`: only regular files, never blocking on
-  a FIFO, bounded by a byte limit.
-* **Format** comes from the bytes, never the extension (real COCO ``.jpg`` files hold PNG
-  data). Pillow is then told to use only that decoder (``formats=[fmt]``), so a file cannot
-  reach a parser it was not sniffed for.
-* **Decompression bombs** are refused from the header (width x height), before any pixel
-  is decoded. Pillow's own bomb check is kept out of the way within our limit (it is raised
-  to the caller's limit while we decode) and anything it still reports maps to
-  ``image_too_large``.
-* **Verification** decodes every pixel once (``LOAD_TRUNCATED_IMAGES`` stays off), so a
-  truncated or corrupt image is an error before it reaches a shard, not in the middle of
-  training; a JPEG may be decoded at 1/8 scale instead (the same verdicts: every
-  coefficient is still entropy-decoded).
-* **Conversion** produces what the shards store: the source JPEG byte for byte when that is
-  already what a viewer sees, otherwise an 8-bit RGB JPEG with EXIF orientation applied.
-  The image stage's :func:`prepare_shard_image` does that, or re-encodes to a maximum side
-  (:class:`ImageTransform`, from the recipe's ``images``), with one decode per image; the
-  codecs are :mod:`tio_data.io.jpeg_codec`'s.
-
-Reject reasons (``ImageError.code``):
-
-``image_missing``            the file does not exist
-``image_not_a_file``         a directory, FIFO, device or socket
-``image_too_large``          more bytes than ``max_bytes`` or more pixels than ``max_pixels``
-``image_unreadable``         permission / I/O error, or bytes that are not an image at all
-``image_format_unsupported`` a known image format we do not store (TIFF, HEIF, ...), or a
-                             pixel mode without a defined range (float ``F``)
-``image_corrupt``            a supported format whose header or pixel data does not decode
-``image_size_mismatch``      the decode finds another frame (size, mode, orientation) than
-                             the header-only scan said (the record's boxes are in that one)
-
-No message ever contains bytes of the file: a record may point at a secret, and the
-message ends up in ``rejects.jsonl``. Pillow's messages are passed through
-:func:`_describe`, which removes the byte and string literals it sometimes quotes.
+The format comes from the bytes, never the extension (real COCO ``.jpg`` files hold PNG
+data), and Pillow may use only that decoder; decompression bombs are refused from the
+header; one full decode verifies an image before it reaches a shard, not in the middle
+of training. :func:`prepare_shard_image` stores the source JPEG byte for byte when that
+is what a viewer sees, else an 8-bit RGB JPEG (README, "Images").
 """
 
 from __future__ import annotations
@@ -140,7 +111,21 @@ _TRANSPOSE = {
 
 
 class ImageError(ValueError):
-    """An image that cannot be used; ``code`` is a stable reject reason."""
+    """An image that cannot be used; ``code`` is a stable reject reason:
+
+    ``image_missing``            the file does not exist
+    ``image_not_a_file``         a directory, FIFO, device or socket
+    ``image_too_large``          more bytes than ``max_bytes`` or more pixels than ``max_pixels``
+    ``image_unreadable``         permission / I/O error, or bytes that are not an image at all
+    ``image_format_unsupported`` a known image format we do not store (TIFF, HEIF, ...), or a
+                                 pixel mode without a defined range (float ``F``)
+    ``image_corrupt``            a supported format whose header or pixel data does not decode
+    ``image_size_mismatch``      the decode finds another frame (size, mode, orientation) than
+                                 the header-only scan said (the record's boxes are in that one)
+
+    No message ever contains bytes of the file (a record may point at a secret, and the
+    message ends up in ``rejects.jsonl``): Pillow's messages go through :func:`_describe`.
+    """
 
     def __init__(self, code: str, message: str) -> None:
         super().__init__(message)

@@ -1,8 +1,6 @@
-"""TiO's published statistics of its training data (spec §5), to set a build beside.
-
-The paper counts, per source, unique images and samples, where a "sample" is a record
-drawn (a GuessWhat?! game counts once, whatever tasks render it): compare with a build's
-training ``records`` per source, not its ``samples`` (which count every task).
+"""TiO's published statistics of its training data (spec §5), to set a build beside. The
+paper's "sample" is a record drawn (a game counts once, whatever tasks render it): compare
+it with a build's training ``records`` per source, not its ``samples``.
 """
 
 from __future__ import annotations

@@ -1,12 +1,6 @@
-"""The data schema: what adapters produce and what the shards contain.
-
-* :class:`GroundingGame`: the raw-record kind of an interactive-grounding game
-  (GuessWhat?!, InViG), normalized from any published layout.
-* :class:`Sample`: one rendered training sample, the ``{key}.json`` of a shard.
-* :class:`Reject`: one line of ``rejects.jsonl``.
-
-Boxes are pixel xyxy floats everywhere in this module (see :mod:`tio_data.core.boxes`).
-The JSON Schemas in ``schemas/`` are generated from these models
+"""The data schema: what adapters produce (records, a union by ``kind``) and what the shards
+contain (:class:`Sample`, :class:`ImageGroup`, :class:`Reject`). Boxes are pixel xyxy
+floats everywhere here. The JSON Schemas in ``schemas/`` are generated from these models
 (``tio-data schema export``); a test fails when they are stale.
 """
 

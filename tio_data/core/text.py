@@ -1,54 +1,10 @@
 """What text is admitted into a prompt: one rule set for every free-text field.
 
-Every utterance, referring expression, caption and category name a source gives goes
-through :func:`clean_text` before it reaches the renderer (:mod:`tio_data.prompts`). The
-renderer puts ``#instruction:``, ``#context:`` and ``#region:`` on their own lines and
-TiO reads location tokens ``<bin_N>`` as boxes, so a source string must not be able to
-open a line or spell a box. The rules, in the order they are applied:
-
-1. **Not a string** -> rejected, ``record_invalid`` (``"{field} must be a string, got
-   int"``). A number or null where text belongs is a schema drift of the source, not
-   text to render (``str(3)`` would silently become an utterance).
-2. **Lone surrogates** (a JSON ``"\\ud800"`` decodes to a ``str`` that has no UTF-8
-   encoding) -> rejected, ``text_invalid``. Such a string cannot be written to a shard,
-   a tokenizer or a JSON file (pydantic's ``model_dump_json`` raises on it), and there is
-   no character to replace it with that would be the source's text.
-3. **Line breaks and tabs** -> one space each: ``\\n``, ``\\r``, ``\\r\\n`` (one space for
-   the pair), ``\\v``, ``\\f``, U+0085 (NEL), U+2028 (line separator), U+2029 (paragraph
-   separator) and ``\\t``. Counted once per text changed as ``text_normalized/line_break``.
-   After this, ``#region:`` or ``#context:`` can only start a line where the renderer puts
-   one. A space (not nothing) keeps the words on either side apart; runs of spaces are
-   not collapsed, TiO's own single-pass ``"  "`` -> ``" "`` replacement applies later as
-   to any text.
-4. **Other control characters are removed**: C0 (U+0000-U+001F except those of rule 3),
-   DEL (U+007F) and C1 (U+0080-U+009F except U+0085). Counted once per text changed as
-   ``text_normalized/control_removed``. Removed rather than rejected: they are invisible,
-   carry no words (NUL padding, terminal escapes, mojibake of a Windows-1252 round trip),
-   and rejecting would drop a whole dialog for a byte nobody can see; removing them
-   cannot open a line (rule 3 ran first) and the location-token check below runs on the
-   result, so removal cannot assemble a token either (``"<bin\\x00_5>"`` is rejected).
-5. **Location tokens** -> rejected, ``text_has_location_token``: any ``<bin_N>`` (``N`` one
-   or more digits, any value) in the text *as TiO will see it*. TiO lower-cases the whole
-   prompt, so ``<BIN_5>`` and ``<Bin_12>`` become real tokens; the check runs on
-   ``text.lower()`` (exactly TiO's operation; ``str.lower`` maps no non-ASCII character
-   onto ``b``, ``i``, ``n``, ``_``, ``<``, ``>`` or a digit, so nothing else becomes one
-   by lower-casing). For non-ASCII text the check also runs on its NFKC form
-   (``＜ｂｉｎ＿５＞`` in full-width letters): whether TiO's tokenizer normalizes text
-   before matching its added tokens is not known here, and such spellings do not occur in
-   natural text, so rejecting them costs nothing. TiO's double-space replacement cannot
-   create a token (it never removes the last space between two characters), and the
-   renderer always puts a space, quote or colon between two fields, so a token cannot
-   straddle fields. Bins outside 0..999 and leading zeros (``<bin_1500>``, ``<bin_007>``)
-   are rejected too: they are not in TiO's vocabulary, but TiO's lenient reader (and
-   :func:`tio_data.core.boxes.parse_tokens` with ``strict=False``) reads them as boxes.
-6. **Everything else is kept as is**: no Unicode normalization, no case change, no
-   stripping beyond what the callers do (emptiness is the caller's check, e.g.
-   ``utterance_empty``), format characters such as zero-width joiners kept (they are
-   part of emoji and of some scripts). Normal text comes out byte-identical to the input,
-   so prompts stay byte-identical to TiO's.
-
-:func:`safe_detail` is the other direction: any string, made safe to put in a reject's
-``detail`` or ``record_id`` (and so in ``rejects.jsonl``).
+Every utterance, referring expression, caption and category name goes through
+:func:`clean_text` before it reaches the renderer. The renderer puts ``#instruction:``,
+``#context:`` and ``#region:`` on their own lines and TiO reads ``<bin_N>`` as boxes, so
+a source string must not be able to open a line or spell a box. :func:`safe_detail` is
+the other direction: any string made safe for a reject's ``detail``.
 """
 
 from __future__ import annotations
@@ -82,9 +38,51 @@ class TextError(ValueError):
 
 
 def clean_text(value: object, *, field: str, counters: Counter[str]) -> str:
-    """``value`` as it may appear in a prompt, or :class:`TextError` (rules in the module
-    docstring). ``field`` names the text in messages (``"utterance 3"``, ``"category"``);
-    ``counters`` receives the ``text_normalized/*`` counts (+1 per text changed)."""
+    """``value`` as it may appear in a prompt, or :class:`TextError`. ``field`` names the
+    text in messages (``"utterance 3"``, ``"category"``); ``counters`` receives the
+    ``text_normalized/*`` counts (+1 per text changed). The rules, in the order applied:
+
+    1. **Not a string** -> rejected, ``record_invalid`` (``"{field} must be a string, got
+       int"``). A number or null where text belongs is a schema drift of the source, not
+       text to render (``str(3)`` would silently become an utterance).
+    2. **Lone surrogates** (a JSON ``"\\ud800"`` decodes to a ``str`` that has no UTF-8
+       encoding) -> rejected, ``text_invalid``. Such a string cannot be written to a shard,
+       a tokenizer or a JSON file (pydantic's ``model_dump_json`` raises on it), and there is
+       no character to replace it with that would be the source's text.
+    3. **Line breaks and tabs** -> one space each: ``\\n``, ``\\r``, ``\\r\\n`` (one space for
+       the pair), ``\\v``, ``\\f``, U+0085 (NEL), U+2028 (line separator), U+2029 (paragraph
+       separator) and ``\\t``. Counted once per text changed as ``text_normalized/line_break``.
+       After this, ``#region:`` or ``#context:`` can only start a line where the renderer puts
+       one. A space (not nothing) keeps the words on either side apart; runs of spaces are
+       not collapsed, TiO's own single-pass ``"  "`` -> ``" "`` replacement applies later as
+       to any text.
+    4. **Other control characters are removed**: C0 (U+0000-U+001F except those of rule 3),
+       DEL (U+007F) and C1 (U+0080-U+009F except U+0085). Counted once per text changed as
+       ``text_normalized/control_removed``. Removed rather than rejected: they are invisible,
+       carry no words (NUL padding, terminal escapes, mojibake of a Windows-1252 round trip),
+       and rejecting would drop a whole dialog for a byte nobody can see; removing them
+       cannot open a line (rule 3 ran first) and the location-token check below runs on the
+       result, so removal cannot assemble a token either (``"<bin\\x00_5>"`` is rejected).
+    5. **Location tokens** -> rejected, ``text_has_location_token``: any ``<bin_N>`` (``N`` one
+       or more digits, any value) in the text *as TiO will see it*. TiO lower-cases the whole
+       prompt, so ``<BIN_5>`` and ``<Bin_12>`` become real tokens; the check runs on
+       ``text.lower()`` (exactly TiO's operation; ``str.lower`` maps no non-ASCII character
+       onto ``b``, ``i``, ``n``, ``_``, ``<``, ``>`` or a digit, so nothing else becomes one
+       by lower-casing). For non-ASCII text the check also runs on its NFKC form
+       (``＜ｂｉｎ＿５＞`` in full-width letters): whether TiO's tokenizer normalizes text
+       before matching its added tokens is not known here, and such spellings do not occur in
+       natural text, so rejecting them costs nothing. TiO's double-space replacement cannot
+       create a token (it never removes the last space between two characters), and the
+       renderer always puts a space, quote or colon between two fields, so a token cannot
+       straddle fields. Bins outside 0..999 and leading zeros (``<bin_1500>``, ``<bin_007>``)
+       are rejected too: they are not in TiO's vocabulary, but TiO's lenient reader (and
+       :func:`tio_data.core.boxes.parse_tokens` with ``strict=False``) reads them as boxes.
+    6. **Everything else is kept as is**: no Unicode normalization, no case change, no
+       stripping beyond what the callers do (emptiness is the caller's check, e.g.
+       ``utterance_empty``), format characters such as zero-width joiners kept (they are
+       part of emoji and of some scripts). Normal text comes out byte-identical to the input,
+       so prompts stay byte-identical to TiO's.
+    """
     if not isinstance(value, str):
         raise TextError("record_invalid", f"{field} must be a string, got {type(value).__name__}")
     _check_surrogates(value, field)

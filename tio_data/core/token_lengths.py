@@ -1,38 +1,8 @@
-"""Token lengths against TiO's limits: TiO's tokenizer, batched counting, what an over-long
-sample becomes, and the per split/task statistics the manifest reports.
-
-**The tokenizer.** TiO's is a BART byte-level BPE (``OFATokenizer``, a slow
-``BartTokenizer`` subclass, run under transformers 4.30.2) with ``<code_0..8191>`` and the
-location tokens ``<bin_0..999>`` added. The files are data the user points the recipe at
-(``tokens.tokenizer``); nothing here downloads or ships them. :func:`load_tio_tokenizer`
-rebuilds that tokenizer with the light ``tokenizers`` library (no ``transformers``) and
-reproduces the reference ids exactly: the added tokens are split out first and swallow
-the whitespace on both sides (4.30's slow tokenizer strips around added tokens given as
-plain strings, so ``region: <bin_1> <bin_2>`` has no space tokens), special tokens keep
-their own ``lstrip``/``rstrip``, ``<s>``/``</s>`` frame every text. Newer transformers
-releases keep those spaces (4 more tokens per region); the reference is the release TiO
-trained with. Checked on every case of ``shared/fixtures/tokenizer_cases.json``.
-
-**Counts** are what TiO's collator measures: tokens of a text with ``<s>`` and ``</s>``,
-so the limits (``max_length`` 240 for the source, 320 for the target in TiO's
-``config/training.yml``) compare directly.
-
-**Truncation** as TiO did it: its collator (``src/tio_utils/data_collator.py`` of TiO)
-tokenizes source *and* target with the one tokenizer loaded with
-``truncation_side="left"``, so both lose their beginning: the source its instruction
-line and opening request, the target its first words (``target_side: right`` keeps the
-beginning instead). A cut at token ids has no exact text: decoding the kept ids adds
-spaces around location tokens, "cleans up" spaces before punctuation and turns a
-character split between two byte tokens into U+FFFD, and re-tokenizing that text gives
-other ids. So a truncated text is stored as the exact *substring* of the rendered text
-that tokenizes to the ids TiO's model saw. The cut moves to the next token boundary (and
-the tokens dropped beyond TiO's cut are counted: ``beyond_tio``) where that is not exact
-(a cut inside a character split over byte tokens, or inside a word whose tail tokenizes
-differently on its own) or where it would split a location group (``region: <bin_a>
-<bin_b> <bin_c> <bin_d>``, which must stay whole to mean a box). Every stored text
-re-tokenizes to exactly ``src_tokens`` / ``tgt_tokens`` tokens, within the limits. A
-truncated source has lost its ``#instruction:`` line, as TiO's model saw it: that is the
-prompt structure a left cut cannot keep.
+"""Token lengths against TiO's limits: TiO's tokenizer rebuilt with ``tokenizers`` (no
+``transformers``; the files are the user's, never downloaded), counts as TiO's collator
+measures them, what an over-long sample becomes (kept, rejected, or truncated on the left
+as TiO's collator does), and the per split/task statistics of the manifest. README,
+"Token lengths", has the rules.
 """
 
 from __future__ import annotations
@@ -237,8 +207,17 @@ def _merges(folder: Path, data: bytes) -> list[tuple[str, str]]:
 
 
 def load_tio_tokenizer(folder: Path) -> LoadedTokenizer:
-    """TiO's tokenizer from its published files, as ``tokenizers`` objects (see the module
-    docstring); a :class:`TokenizerError` naming the file if anything does not fit."""
+    """TiO's tokenizer from its published files, as ``tokenizers`` objects; a
+    :class:`TokenizerError` naming the file if anything does not fit.
+
+    TiO's is a BART byte-level BPE (``OFATokenizer``, a slow ``BartTokenizer`` subclass,
+    run under transformers 4.30.2) with ``<code_0..8191>`` and ``<bin_0..999>`` added. The
+    rebuild reproduces the reference ids exactly: the added tokens are split out first and
+    swallow the whitespace on both sides (4.30's slow tokenizer strips around added tokens
+    given as plain strings, so ``region: <bin_1> <bin_2>`` has no space tokens), special
+    tokens keep their own ``lstrip``/``rstrip``, ``<s>``/``</s>`` frame every text. Newer
+    transformers releases keep those spaces; the reference is the release TiO trained with
+    (checked on every case of ``shared/fixtures/tokenizer_cases.json``)."""
     try:
         from tokenizers import AddedToken, Tokenizer, decoders, models, pre_tokenizers, processors
     except ImportError:
@@ -329,8 +308,16 @@ class TokenCounter:
     def cut(self, text: str, max_tokens: int, side: Side) -> tuple[str, int, int]:
         """``text`` cut to ``max_tokens`` (``<s>``/``</s>`` included) on ``side``, as the
         exact substring that tokenizes to the ids TiO's truncation keeps, moved to the
-        next place where that holds and no location group is split (module docstring):
-        (text, tokens removed, of which beyond TiO's cut)."""
+        next place where that holds and no location group is split:
+        (text, tokens removed, of which beyond TiO's cut).
+
+        A cut at token ids has no exact text: decoding the kept ids adds spaces around
+        location tokens, "cleans up" spaces before punctuation and turns a character split
+        between two byte tokens into U+FFFD, and re-tokenizing that text gives other ids.
+        The cut moves on (the extra tokens counted ``beyond_tio``) where it is not exact (a
+        cut inside a character split over byte tokens, or inside a word whose tail
+        tokenizes differently on its own) or where it would split a location group
+        (``region: <bin_a> <bin_b> <bin_c> <bin_d>``, which must stay whole to mean a box)."""
         enc = self._tok.encode(text, add_special_tokens=False)
         ids, offsets = enc.ids, enc.offsets
         n, keep = len(ids), max_tokens - SPECIAL_PER_TEXT
