@@ -1,16 +1,9 @@
-"""Recipes: typed, versioned YAML describing which sources and tasks make a corpus.
-
-A recipe names its sources (adapter + folder), and per output split the
-``(source, task, p)`` entries of TiO's mixing rule (spec §5). Unknown keys are an
-error, so a typo never silently changes a corpus. A recipe may instead be written as the
-changes it makes to another (``extends: full.yaml``, :class:`RecipeExtension`): an
-ablation is then the few entries it removes, and resolves to an ordinary :class:`Recipe`.
-
-A recipe is user input and is read defensively: the file must be a regular UTF-8 file of
-at most :data:`MAX_RECIPE_BYTES`; the YAML is read by :class:`_RecipeLoader`, which bounds
-what anchors and aliases expand to (a "billion laughs" document is refused before anything
-walks it), bounds nesting, refuses duplicate keys and keeps to JSON's data model. Every
-problem is a :class:`RecipeError` with one line naming the file.
+"""Recipes: typed, versioned YAML describing which sources and tasks make a corpus: its
+sources (adapter + folder) and, per output split, the ``(source, task, p)`` entries of
+TiO's mixing rule (spec §5). Unknown keys are an error, so a typo never silently changes
+a corpus; ``extends:`` writes an ablation as the changes it makes to another recipe. A
+recipe is user input, read defensively (:class:`_RecipeLoader`): every problem is a
+:class:`RecipeError` with one line naming the file.
 """
 
 from __future__ import annotations
