@@ -1,15 +1,9 @@
-"""The adapter contract: official source files in, :class:`GroundingGame` or :class:`Reject` out.
-
-An adapter lists its input files (:meth:`Adapter.discover`, a deterministic list: one
-scan task per file) and streams one file (:meth:`Adapter.read`). It never raises on bad
-input: every record it reads comes out either as a record or as a reject with a reason
-and a position, so the build can account for all of them. The record boundary is
-:meth:`Adapter.guarded`: whatever one record makes Python or a library raise there
-becomes that record's reject, with a reason code per kind of failure.
-
-Every path a record names goes through :meth:`Adapter.image_file`, which keeps reads under
-the sources root (or the recipe's image folder); every text field through
-:func:`tio_data.core.text.clean_text`; every image id through :mod:`tio_data.core.image_ids`.
+"""The adapter contract: official source files in, records or :class:`Reject` out. An
+adapter lists its input files (one scan task each) and streams them, and never raises on
+bad input: whatever one record makes Python or a library raise becomes that record's
+reject at :meth:`Adapter.guarded`, so the build can account for every record. Paths,
+texts and image ids go through the shared checks (:meth:`Adapter.image_file`,
+:func:`~tio_data.core.text.clean_text`, :mod:`tio_data.core.image_ids`).
 """
 
 from __future__ import annotations

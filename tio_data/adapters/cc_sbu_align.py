@@ -1,33 +1,5 @@
-"""MiniGPT-4's ``cc_sbu_align``: about 3.4K SBU / Conceptual Captions images with long captions.
-
-Layout read (see ``../shared/spec/sources.md``)::
-
-    {path}/filter_cap.json     {"annotations": [{"image_id": "2", "caption": "..."}, ...]}
-    {path}/image/{image_id}.jpg
-
-The annotations are streamed (:func:`tio_data.io.json_documents.iter_json_items`, prefix
-``annotations.item``), never loaded whole. The image folder is the source folder unless the
-recipe's ``images`` says otherwise; images are ``image/{image_id}.jpg`` under it, the id as
-written in the file. Every record is in split ``train`` (the source has no evaluation split).
-
-* ``image_id`` is a string of digits (a real file: ``"2"``, ``"3"``, ...) in its canonical
-  form: the global image id is ``cc_sbu_align.{int(image_id)}``; anything else (``"5\n"``,
-  ``"05"``, ``" 5"``, ``"+5"``) is ``image_id_malformed`` (checked before the id is used in a
-  path: two spellings of one id would be two records on one image under two file names).
-* ``annotations`` must be an array: an object or a string there stops the build
-  (:class:`~tio_data.errors.InputDriftError`, from the reader), as VisDial's drift does.
-* Each entry is one record, as TiO counted pairs. Copies of ``filter_cap.json`` exist in which
-  an ``image_id`` appears several times: a further entry with another caption is a record of
-  its own with the id ``{image_id}-{k}`` (:class:`~tio_data.adapters.llava.OccurrenceIds`), an
-  entry identical to an earlier one is ``duplicate_record`` (it would add weight, not a
-  sample).
-* The caption goes through :func:`tio_data.core.text.clean_text`; an empty one is
-  ``caption_empty``.
-
-Reject reasons of this adapter: ``caption_empty``, ``duplicate_record``, ``record_invalid`` (an
-entry that is not an object, a field missing or not a string), and the shared ones
-(``image_id_malformed``, ``image_missing`` and the other image reasons, ``path_outside_sources``,
-``text_has_location_token``, ``file_unreadable`` / ``json_malformed`` for a broken document).
+"""MiniGPT-4's ``cc_sbu_align``: about 3.4K SBU / Conceptual Captions images with long
+captions, one caption record per entry of ``filter_cap.json`` (train split only).
 """
 
 from __future__ import annotations
@@ -67,6 +39,39 @@ _ID_RE = re.compile(r"0|[1-9][0-9]{0,19}")
 
 @register
 class CcSbuAlignAdapter(Adapter):
+    """``filter_cap.json`` (streamed) and ``image/{image_id}.jpg``, one record per entry.
+
+    Layout read (see ``../shared/spec/sources.md``)::
+
+        {path}/filter_cap.json     {"annotations": [{"image_id": "2", "caption": "..."}, ...]}
+        {path}/image/{image_id}.jpg
+
+    The annotations are streamed (:func:`tio_data.io.json_documents.iter_json_items`, prefix
+    ``annotations.item``), never loaded whole. The image folder is the source folder unless the
+    recipe's ``images`` says otherwise; images are ``image/{image_id}.jpg`` under it, the id as
+    written in the file. Every record is in split ``train`` (the source has no evaluation split).
+
+    * ``image_id`` is a string of digits (a real file: ``"2"``, ``"3"``, ...) in its canonical
+      form: the global image id is ``cc_sbu_align.{int(image_id)}``; anything else (``"5\\n"``,
+      ``"05"``, ``" 5"``, ``"+5"``) is ``image_id_malformed`` (checked before the id is used in a
+      path: two spellings of one id would be two records on one image under two file names).
+    * ``annotations`` must be an array: an object or a string there stops the build
+      (:class:`~tio_data.errors.InputDriftError`, from the reader), as VisDial's drift does.
+    * Each entry is one record, as TiO counted pairs. Copies of ``filter_cap.json`` exist in which
+      an ``image_id`` appears several times: a further entry with another caption is a record of
+      its own with the id ``{image_id}-{k}`` (:class:`~tio_data.adapters.llava.OccurrenceIds`), an
+      entry identical to an earlier one is ``duplicate_record`` (it would add weight, not a
+      sample).
+    * The caption goes through :func:`tio_data.core.text.clean_text`; an empty one is
+      ``caption_empty``.
+
+    Reject reasons of this adapter: ``caption_empty``, ``duplicate_record``, ``record_invalid`` (an
+    entry that is not an object, a field missing or not a string), and the shared ones
+    (``image_id_malformed``, ``image_missing`` and the other image reasons,
+    ``path_outside_sources``, ``text_has_location_token``, ``file_unreadable`` / ``json_malformed``
+    for a broken document).
+    """
+
     name = "cc_sbu_align"
     kind = "caption"
     info = SourceInfo(

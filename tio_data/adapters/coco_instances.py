@@ -1,69 +1,8 @@
 """COCO instances adapter: COCO's official annotation files, one
-:class:`~tio_data.core.schema.Detection` per image (every annotated box with its category), for
-the existence question (``coco_existence``).
-
-Layout read (the recipe's ``path``; images under ``images``, default ``coco``)::
-
-    {path}/instances_train2014.json   or instances_train2017.json
-    {path}/instances_val2014.json     or instances_val2017.json   (only if ``files`` names it)
-    {images}/train2014/COCO_train2014_%012d.jpg   {images}/val2014/COCO_val2014_%012d.jpg
-    {images}/train2017/%012d.jpg                  {images}/val2017/%012d.jpg
-
-A file is one JSON document {``images`` [{``id``, ``width``, ``height``, ...}],
-``annotations`` [{``id``, ``image_id``, ``category_id``, ``bbox`` COCO ``[x, y, w, h]``
-pixels, ``iscrowd``, ``segmentation``, ...}], ``categories`` [{``id``, ``name``, ...}]}.
-The image file name is built from the image id and the file's split and year (as RefCOCO's
-adapter does); ``file_name`` is not trusted as a path.
-
-**Only the train files by default** (option ``files``). Every split of a recipe other than
-its train split is an evaluation split, whose images are kept out of training *from every
-source*. Reading ``instances_val2014.json`` would therefore make every COCO val2014 photo
-an evaluation image and remove it from VisDial's and GuessWhat?!'s training data (both
-train on val2014 photos). So by default only ``instances_train{2014,2017}.json`` are read;
-name the files to read explicitly (``files: [instances_train2017.json,
-instances_val2017.json]``) only when that exclusion is what you want. One year at a time:
-train2017 holds train2014 and most of val2014, so two years would give each photo twice.
-
-How a file is read: one scan task per file, one streaming pass over the document
-(:func:`~tio_data.io.json_documents.iter_json_items` on ``images.item``, ``annotations.item``
-and ``categories.item`` at once; never ``json.load``: train2014's file is about 330 MB,
-mostly segmentations). Annotations are not grouped by image in the file, so the pass keeps
-what the records need compactly, in typed arrays (:class:`_Annotations`: per annotation its
-position, id, image id, category id and box, 7 x 8 bytes: about 48 MB for train2017's 860K
-annotations; per image its position, id and size, about 118K x 3 x 8 bytes plus a dict from
-id to position, about 15 MB) and groups them by image after the pass (a stable argsort by
-image id). Segmentations are never kept. The categories come last in the official files,
-which is why no record is made before the pass ends.
-
-Decisions:
-
-* **Crowd boxes are kept** (``iscrowd: 1``, counted as ``boxes/iscrowd``): a crowd box is
-  the region of several instances of its category, so its category is in the image;
-  dropping it would let the existence question answer "no" about a crowd of people.
-* **An image with a bad annotation is rejected whole** (the reason is the annotation's, the
-  detail names it): a record that silently lost a box could lose its category, and the
-  existence question would then draw it as absent. The same holds for a box that
-  quantizes to no region (``box_degenerate``) and an unknown ``category_id``
-  (``label_unknown``).
-* A document that cannot be read to its end, or whose annotations could not all be read
-  (an annotation over ``limits.max_record_bytes``), rejects every image of the file as
-  ``file_unreadable`` for the same reason (besides the bad item's own reject). A bad entry
-  of ``images`` (``width: 1e400``, a lone surrogate, over the size limit) is that entry's
-  reject only (its image still named when its id can be read); its annotations then
-  belong to no image entry (``image_info_missing``).
-
-Accounting: every entry of ``images`` is a record or a reject (at ``row`` = its index in
-``images``), and so is every annotation that belongs to no image entry (at ``row`` = its
-index in ``annotations``; the detail says ``annotations[k]``). So a file's read count is
-its image entries plus its orphan annotations (plus bad items). Reject reasons besides the
-shared ones (image, box, text): ``image_info_missing`` (an annotation whose ``image_id`` is
-not in ``images``), ``objects_empty`` (an image entry without annotations),
-``label_unknown``, ``duplicate_record`` (an image id listed twice: the later entry),
-``record_invalid`` (an entry without a usable id, size or ``bbox``), ``file_unreadable``.
-
-``vocabulary()`` (the categories a negative may name): the category names of the files
-read, sorted. It streams each file once more, reading only ``categories``: a second full
-parse at write time (about as long as the scan of the file).
+:class:`~tio_data.core.schema.Detection` per image (every annotated box with its category),
+for the existence question (``coco_existence``). Only the train files are read unless the
+``files`` option names others: a val file would make every COCO val photo an evaluation
+image and remove it from the other sources' training data.
 """
 
 from __future__ import annotations
@@ -120,7 +59,17 @@ def _int(value: object) -> int | None:
 
 @dataclass
 class _Annotations:
-    """What one pass keeps of a file (see the module docstring for the memory)."""
+    """What one pass keeps of a file, compactly, in typed arrays.
+
+    A file is one scan task and one streaming pass over the document
+    (:func:`~tio_data.io.json_documents.iter_json_items` on ``images.item``,
+    ``annotations.item`` and ``categories.item`` at once; never ``json.load``: the train
+    files are hundreds of MB, mostly segmentations, which are never kept). Annotations are
+    not grouped by image in the file, so the pass keeps per annotation its position, id,
+    image id, category id and box (7 x 8 bytes) and per image its position, id and size,
+    and groups them by image after the pass (a stable argsort by image id). The categories
+    come last in the official files, which is why no record is made before the pass ends.
+    """
 
     ann_row: array = field(default_factory=lambda: array("q"))  # index in annotations
     ann_id: array = field(default_factory=lambda: array("q"))  # -1: none
@@ -137,7 +86,56 @@ class _Annotations:
 
 @register
 class CocoInstancesAdapter(Adapter):
-    """COCO ``instances_*.json`` -> one :class:`Detection` per image (module docstring)."""
+    """COCO ``instances_*.json`` -> one :class:`Detection` per image, every box with its category.
+
+    Layout read (the recipe's ``path``; images under ``images``, default ``coco``)::
+
+        {path}/instances_train2014.json   or instances_train2017.json
+        {path}/instances_val2014.json     or instances_val2017.json   (only if ``files`` names it)
+        {images}/train2014/COCO_train2014_%012d.jpg   {images}/val2014/COCO_val2014_%012d.jpg
+        {images}/train2017/%012d.jpg                  {images}/val2017/%012d.jpg
+
+    A file is one JSON document {``images`` [{``id``, ``width``, ``height``, ...}],
+    ``annotations`` [{``id``, ``image_id``, ``category_id``, ``bbox`` COCO ``[x, y, w, h]``
+    pixels, ``iscrowd``, ``segmentation``, ...}], ``categories`` [{``id``, ``name``, ...}]}.
+    The image file name is built from the image id and the file's split and year (as RefCOCO's
+    adapter does); ``file_name`` is not trusted as a path.
+
+    **Only the train files by default** (option ``files``). Every split of a recipe other than
+    its train split is an evaluation split, whose images are kept out of training *from every
+    source*. Reading ``instances_val2014.json`` would therefore make every COCO val2014 photo
+    an evaluation image and remove it from VisDial's and GuessWhat?!'s training data (both
+    train on val2014 photos). So by default only ``instances_train{2014,2017}.json`` are read;
+    name the files to read explicitly (``files: [instances_train2017.json,
+    instances_val2017.json]``) only when that exclusion is what you want. One year at a time:
+    train2017 holds train2014 and most of val2014, so two years would give each photo twice.
+
+    Decisions:
+
+    * **Crowd boxes are kept** (``iscrowd: 1``, counted as ``boxes/iscrowd``): a crowd box is
+      the region of several instances of its category, so its category is in the image;
+      dropping it would let the existence question answer "no" about a crowd of people.
+    * **An image with a bad annotation is rejected whole** (the reason is the annotation's, the
+      detail names it): a record that silently lost a box could lose its category, and the
+      existence question would then draw it as absent. The same holds for a box that
+      quantizes to no region (``box_degenerate``) and an unknown ``category_id``
+      (``label_unknown``).
+    * A document that cannot be read to its end, or whose annotations could not all be read
+      (an annotation over ``limits.max_record_bytes``), rejects every image of the file as
+      ``file_unreadable`` for the same reason (besides the bad item's own reject). A bad entry
+      of ``images`` (``width: 1e400``, a lone surrogate, over the size limit) is that entry's
+      reject only (its image still named when its id can be read); its annotations then
+      belong to no image entry (``image_info_missing``).
+
+    Accounting: every entry of ``images`` is a record or a reject (at ``row`` = its index in
+    ``images``), and so is every annotation that belongs to no image entry (at ``row`` = its
+    index in ``annotations``; the detail says ``annotations[k]``). So a file's read count is
+    its image entries plus its orphan annotations (plus bad items). Reject reasons besides the
+    shared ones (image, box, text): ``image_info_missing`` (an annotation whose ``image_id`` is
+    not in ``images``), ``objects_empty`` (an image entry without annotations),
+    ``label_unknown``, ``duplicate_record`` (an image id listed twice: the later entry),
+    ``record_invalid`` (an entry without a usable id, size or ``bbox``), ``file_unreadable``.
+    """
 
     name = "coco_instances"
     kind = "detection"
@@ -192,6 +190,9 @@ class CocoInstancesAdapter(Adapter):
         return sorted(files, key=lambda f: f.rel)
 
     def vocabulary(self) -> tuple[str, ...]:
+        """The categories a negative may name: the category names of the files read, sorted.
+        It streams each file once more, reading only ``categories``: a second full parse at
+        write time."""
         names: set[str] = set()
         counters: Counter[str] = Counter()
         for f in self.discover():

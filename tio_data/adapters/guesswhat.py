@@ -1,17 +1,5 @@
-"""GuessWhat?! adapter: both published JSON-lines variants and the hub parquet copy.
-
-Layouts read (see ``../shared/spec/sources.md``):
-
-* ``guesswhat.{train,valid,test}.jsonl.gz``, variant "image": ``image`` {id, file_name,
-  width, height}, ``objects`` a list, ``qas`` [{question, answer}], ``id``.
-* the same files, variant "picture": ``picture`` {...}, ``picture_id``, ``dialogue_id``,
-  ``objects`` a dict keyed by the object id, ``qas`` [{q, a}].
-  The variant is detected per line, so a file may even mix them.
-* hub copy ``jxu124/guesswhat`` as parquet: ``raw_objects`` / ``raw_info`` JSON strings,
-  ``dialog`` [[q, a]], ``bbox``, ``global_image_id``, ``image_path``, ``anns_id``.
-
-Boxes are COCO ``[x, y, w, h]`` pixels in every variant. Images are COCO 2014, under the
-image root as ``train2014/COCO_train2014_%012d.jpg`` (the folder is read from the name).
+"""GuessWhat?! adapter: the games of both published JSON-lines variants and of the hub
+parquet copy, normalized to one :class:`~tio_data.core.schema.GroundingGame`.
 """
 
 from __future__ import annotations
@@ -62,6 +50,20 @@ HUB_COLUMNS = [
 
 @register
 class GuessWhatAdapter(Adapter):
+    """GuessWhat?! games from the JSON-lines release or the hub parquet copy.
+
+    * ``guesswhat.{train,valid,test}.jsonl.gz``, variant "image": ``image`` {id, file_name,
+      width, height}, ``objects`` a list, ``qas`` [{question, answer}], ``id``; variant
+      "picture": ``picture`` {...}, ``picture_id``, ``dialogue_id``, ``objects`` a dict keyed
+      by the object id, ``qas`` [{q, a}]. The variant is detected per line, so a file may
+      even mix them.
+    * hub copy ``jxu124/guesswhat`` as parquet: ``raw_objects`` / ``raw_info`` JSON strings,
+      ``dialog`` [[q, a]], ``bbox``, ``global_image_id``, ``image_path``, ``anns_id``.
+
+    Boxes are COCO ``[x, y, w, h]`` pixels in every variant. Images are COCO 2014, under the
+    image root as ``train2014/COCO_train2014_%012d.jpg`` (the folder is read from the name).
+    """
+
     name = "guesswhat"
     kind = "grounding_game"
     info = SourceInfo(

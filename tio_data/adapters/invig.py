@@ -1,21 +1,7 @@
 """InViG adapter: the three hub schemas of ``jxu124/invig`` (as parquet on disk) and the
-raw jsonl release.
-
-* hub v1 (what TiO trained on), one row per referred object: ``id``, ``dialog`` (pairs),
-  ``bbox``, ``category``, ``image_path``, ``global_image_id``, ``raw_target``, ``raw_anns``.
-* hub v2: ``dialog``, ``bbox``, ``image`` (embedded), ``image_id``.
-* hub v3 (current), one row per image: ``ref_list`` [{bbox, category, dialog, id}],
-  ``image_info`` {file_name, height, id, width}, ``image`` (embedded).
-* raw release: jsonl with ``filename``, ``width``, ``height``, ``id``, ``label``,
-  ``ann`` {bboxes, ref_exp, questions, answers, ref_bboxes} (pixel xyxy).
-
-The hub schema is detected from the parquet columns. Dialogs are (robot, human) pairs
-whose first pair is ``["", request]``; that empty slot is checked (spec §4), never
-assumed. Whether a box is pixel or normalized xyxy is not documented for every schema,
-so each box is classified by :func:`tio_data.core.boxes.classify_box_convention` (a box that
-fits neither is ``box_convention_ambiguous``) and the count of
-each convention is reported (``bbox_convention/*``). Embedded images are extracted once
-into the build's work dir, content-addressed.
+raw jsonl release, normalized to one :class:`~tio_data.core.schema.GroundingGame`. The
+empty first robot slot is checked and each box's convention (pixel or normalized) is
+classified, never assumed, because the schemas do not all document them.
 """
 
 from __future__ import annotations
@@ -66,6 +52,25 @@ IMAGE_SPLITS = ("train", "validation", "test")  # OpenImages folders under the i
 
 @register
 class InvigAdapter(Adapter):
+    """InViG dialogs from the three hub schemas of ``jxu124/invig`` or the raw jsonl release.
+
+    * hub v1 (what TiO trained on), one row per referred object: ``id``, ``dialog`` (pairs),
+      ``bbox``, ``category``, ``image_path``, ``global_image_id``, ``raw_target``, ``raw_anns``.
+    * hub v2: ``dialog``, ``bbox``, ``image`` (embedded), ``image_id``.
+    * hub v3 (current), one row per image: ``ref_list`` [{bbox, category, dialog, id}],
+      ``image_info`` {file_name, height, id, width}, ``image`` (embedded).
+    * raw release: jsonl with ``filename``, ``width``, ``height``, ``id``, ``label``,
+      ``ann`` {bboxes, ref_exp, questions, answers, ref_bboxes} (pixel xyxy).
+
+    The hub schema is detected from the parquet columns. Dialogs are (robot, human) pairs
+    whose first pair is ``["", request]``; that empty slot is checked (spec §4), never
+    assumed. Whether a box is pixel or normalized xyxy is not documented for every schema,
+    so each box is classified by :func:`tio_data.core.boxes.classify_box_convention` (a box that
+    fits neither is ``box_convention_ambiguous``) and the count of
+    each convention is reported (``bbox_convention/*``). Embedded images are extracted once
+    into the build's work dir, content-addressed.
+    """
+
     name = "invig"
     kind = "grounding_game"
     info = SourceInfo(

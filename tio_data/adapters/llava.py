@@ -1,47 +1,7 @@
-"""LLaVA instruction data (``LLaVA-Instruct-150K``): conversations about COCO train2017 images.
-
-Layout read (see ``../shared/spec/sources.md``): one of ``llava_instruct_150k.json``,
-``conversation_58k.json``, ``complex_reasoning_77k.json``, ``detail_23k.json`` in the source
-folder, chosen by the option ``file`` (the stem; required), so a recipe has one source per
-file. Each is one indented JSON list of ``{id, image, conversations: [{from, value}]}``,
-streamed item by item (:func:`tio_data.io.json_documents.iter_json_items`), never loaded whole.
-Every record is in split ``train`` (LLaVA has no evaluation split) and carries the stem as
-:attr:`~tio_data.core.schema.Conversation.subset`: the tasks of :mod:`tio_data.prompts.llava`
-render only the subset they are named after.
-
-* ``id`` is the 12-digit COCO id as a string: the global image id is ``coco.{int(id)}`` (COCO
-  2014 and 2017 share ids), so a LLaVA image is the same photo as a GuessWhat?!, RefCOCO or
-  VisDial image of that id and leakage control sees it.
-* ``image`` is the COCO 2017 file name (``000000033471.jpg``); its number must be the id
-  (``image_id_inconsistent`` otherwise). The file is looked up under the image root (default
-  ``coco``) in this order: ``train2017/{image}``, then the same photo under its COCO 2014
-  names ``train2014/COCO_train2014_%012d.jpg`` and ``val2014/COCO_val2014_%012d.jpg``
-  (train2017 is train2014 plus most of val2014, so a COCO 2014 download holds every LLaVA
-  image). A name with a folder (``coco/train2017/...`` in related files) is read as given.
-* ``conversations`` alternate ``human`` / ``gpt`` starting with ``human`` and end with
-  ``gpt``; ``gpt`` becomes the speaker ``agent``. The ``<image>`` marker is removed wherever
-  it stands, with the line break next to it (before the text in some records, after it in
-  others: detected per text, counted as ``llava/image_marker_{before,after,elsewhere}``).
-  Texts then go through :func:`tio_data.core.text.clean_text`: the blank lines of long answers
-  become spaces (``text_normalized/line_break``). TiO's older code kept them (it only
-  removed ``"<image>\\n"``); here they cannot stay: an assistant turn is also context of a
-  later turn (``#context:`` must stay one line) and ``tio-data validate`` refuses a target
-  with a line break that is not a detection line. ``"\\n\\n"`` becomes two spaces, which
-  TiO's double-space replacement makes one.
-* The same ``id`` occurs several times in ``llava_instruct_150k.json`` (it merges the three
-  other files): record ids are made injective by :class:`OccurrenceIds` (``{id}``, then
-  ``{id}-1``, ``{id}-2`` for further conversations about that image); an identical copy of
-  an earlier item is ``duplicate_record``.
-
-Reject reasons of this adapter: ``conversation_empty``, ``conversation_speaker_unknown`` (a
-``from`` other than human/gpt), ``conversation_not_alternating``, ``conversation_unanswered``
-(ends with a human turn), ``utterance_empty`` (nothing left of a value once the marker is
-removed), ``text_has_image_marker`` (a text that still spells the marker once its markers are
-removed, e.g. ``<imag<image>e>``), ``image_missing`` (no file in any of the places above),
-``image_id_inconsistent``,
-``duplicate_record``, ``record_invalid`` (not an object, a field missing or of the wrong
-type), and the shared ones (``image_id_malformed``, ``text_has_location_token``, image and
-path reasons, and ``file_unreadable`` / ``json_malformed`` for a document cut short).
+"""LLaVA instruction data (``LLaVA-Instruct-150K``): conversations about COCO train2017
+images, streamed item by item from the release's JSON lists. Images are COCO photos under
+their global ``coco.{id}``, so leakage control sees them as the same photos as the other
+COCO sources'.
 """
 
 from __future__ import annotations
@@ -118,6 +78,52 @@ def without_image_marker(text: object, counters: Counter[str]) -> object:
 
 @register
 class LlavaAdapter(Adapter):
+    """LLaVA conversations about COCO photos, one source per file of the release.
+
+    Layout read (see ``../shared/spec/sources.md``): one of ``llava_instruct_150k.json``,
+    ``conversation_58k.json``, ``complex_reasoning_77k.json``, ``detail_23k.json`` in the source
+    folder, chosen by the option ``file`` (the stem; required), so a recipe has one source per
+    file. Each is one indented JSON list of ``{id, image, conversations: [{from, value}]}``,
+    streamed item by item (:func:`tio_data.io.json_documents.iter_json_items`), never loaded whole.
+    Every record is in split ``train`` (LLaVA has no evaluation split) and carries the stem as
+    :attr:`~tio_data.core.schema.Conversation.subset`: the tasks of :mod:`tio_data.prompts.llava`
+    render only the subset they are named after.
+
+    * ``id`` is the 12-digit COCO id as a string: the global image id is ``coco.{int(id)}`` (COCO
+      2014 and 2017 share ids), so a LLaVA image is the same photo as a GuessWhat?!, RefCOCO or
+      VisDial image of that id and leakage control sees it.
+    * ``image`` is the COCO 2017 file name (``000000033471.jpg``); its number must be the id
+      (``image_id_inconsistent`` otherwise). The file is looked up under the image root (default
+      ``coco``) in this order: ``train2017/{image}``, then the same photo under its COCO 2014
+      names ``train2014/COCO_train2014_%012d.jpg`` and ``val2014/COCO_val2014_%012d.jpg``
+      (train2017 is train2014 plus most of val2014, so a COCO 2014 download holds every LLaVA
+      image). A name with a folder (``coco/train2017/...`` in related files) is read as given.
+    * ``conversations`` alternate ``human`` / ``gpt`` starting with ``human`` and end with
+      ``gpt``; ``gpt`` becomes the speaker ``agent``. The ``<image>`` marker is removed wherever
+      it stands, with the line break next to it (before the text in some records, after it in
+      others: detected per text, counted as ``llava/image_marker_{before,after,elsewhere}``).
+      Texts then go through :func:`tio_data.core.text.clean_text`: the blank lines of long answers
+      become spaces (``text_normalized/line_break``). TiO's older code kept them (it only
+      removed ``"<image>\\n"``); here they cannot stay: an assistant turn is also context of a
+      later turn (``#context:`` must stay one line) and ``tio-data validate`` refuses a target
+      with a line break that is not a detection line. ``"\\n\\n"`` becomes two spaces, which
+      TiO's double-space replacement makes one.
+    * The same ``id`` occurs several times in ``llava_instruct_150k.json`` (it merges the three
+      other files): record ids are made injective by :class:`OccurrenceIds` (``{id}``, then
+      ``{id}-1``, ``{id}-2`` for further conversations about that image); an identical copy of
+      an earlier item is ``duplicate_record``.
+
+    Reject reasons of this adapter: ``conversation_empty``, ``conversation_speaker_unknown`` (a
+    ``from`` other than human/gpt), ``conversation_not_alternating``, ``conversation_unanswered``
+    (ends with a human turn), ``utterance_empty`` (nothing left of a value once the marker is
+    removed), ``text_has_image_marker`` (a text that still spells the marker once its markers are
+    removed, e.g. ``<imag<image>e>``), ``image_missing`` (no file in any of the places above),
+    ``image_id_inconsistent``,
+    ``duplicate_record``, ``record_invalid`` (not an object, a field missing or of the wrong
+    type), and the shared ones (``image_id_malformed``, ``text_has_location_token``, image and
+    path reasons, and ``file_unreadable`` / ``json_malformed`` for a document cut short).
+    """
+
     name = "llava"
     kind = "conversation"
     info = SourceInfo(
@@ -225,7 +231,7 @@ class LlavaAdapter(Adapter):
         )
 
     def _image_path(self, name: object, global_id: str | None) -> Path:
-        """The image file of ``name`` (lookup order in the module docstring), confined to the
+        """The image file of ``name`` (lookup order in :class:`LlavaAdapter`), confined to the
         image folder. ``global_id`` None: the lenient lookup of a rejected record's image."""
         if not isinstance(name, str):
             raise RecordError(

@@ -1,75 +1,7 @@
 """OpenImages boxes adapter: the V4-V7 box CSVs and a boxable class list, one
-:class:`~tio_data.core.schema.Detection` per image.
-
-Layout read (the recipe's ``path``; images under ``images``, default ``openimages``)::
-
-    {path}/oidv6-train-annotations-bbox.csv   or train-annotations-bbox.csv (the V4/V5 name)
-    {path}/validation-annotations-bbox.csv
-    {path}/test-annotations-bbox.csv
-    {path}/class-descriptions-boxable.csv     V4-V6: no header, ``LabelName,DisplayName``
-      or oidv7-class-descriptions-boxable.csv V7: with that header, disambiguated names
-    {images}/{train,validation,test}/{ImageID}.jpg
-
-Box CSV columns: ``ImageID, Source, LabelName, Confidence, XMin, XMax, YMin, YMax,
-IsOccluded, IsTruncated, IsGroupOf, IsDepiction, IsInside``, coordinates normalized (note
-the order XMin, XMax, YMin, YMax), written by whatever tool made the copy (float noise
-``0.8370000000000001``, exponents ``1.9e-05``). ``bbox_labels_600_hierarchy.json`` is not a
-class list (it repeats labels and has ``Part`` children) and is never read.
-
-Why the reading is shaped this way:
-
-* The train CSV is about 2 GB and, like real subsets, not sorted by ImageID (rows are
-  grouped by label, one image's rows scattered through the file). Each CSV is split
-  into ``ceil(bytes / bucket_mib MiB)`` scan tasks by the first 8 hex digits of the
-  ImageID (``int(id[:8], 16) % n``: stable across runs and library versions, uniform
-  because the ids are hashes). A task reads the file in blocks of whole lines
-  (:func:`~tio_data.io.readers.iter_line_blocks`: a line over ``limits.max_record_bytes`` or
-  holding a NUL byte is refused without being held), parses each block with polars (only
-  the needed columns), keeps the rows of its bucket and sorts them by (ImageID, line): its
-  memory is bounded by one bucket and one block, never by the file or one line, and the
-  tasks run in parallel. (Measured before the blocks, with polars' streaming ``scan_csv``:
-  a task peaks at about 0.55-0.6 GB with the default
-  128 MiB buckets on a 0.3 GB and on a 1.2 GB file alike (polars' scan alone holds about
-  0.35 GB); one bucket for the whole 0.3 GB file peaks at 0.95 GB. The blocks measured the
-  same on a 0.3 GB file: 0.44 GB and about the same time with 3 buckets.)
-* The CSV is read without quoting (no published box CSV quotes a field), so one line is one
-  row and ``line`` in a reject is the line of the file (1-based, the header is line 1);
-  a stray quote makes that row's fields bad instead of swallowing the rest of the file.
-  Bytes that are not UTF-8 are replaced (U+FFFD), so they make one row bad, not the file.
-
-What a record is, and what is rejected (every data line is exactly one of: a box of a
-record, a dropped box (counted), a rejected row, a row of a rejected image):
-
-* A row that cannot be a box is rejected at its line: a field missing (``record_invalid``),
-  a coordinate that is not a number (``box_malformed``), a label not in the class list
-  (``label_unknown``: a class-list mismatch is worth seeing at its position, so it is never
-  dropped silently), NaN/inf (``box_nan``), XMin > XMax or YMin > YMax
-  (``box_inverted``), zero area (``box_zero_area``), a coordinate outside [0, 1] by more than
-  the codec's tolerance (``box_outside_image``; float noise at the border is clamped).
-* An image whose id is malformed (``image_id_malformed``), whose file is missing or unusable
-  (``image_missing``, ``image_corrupt``, ...) is rejected once, at its first line.
-* A valid box that quantizes to no region is dropped (``box_dropped/box_degenerate``), as is a
-  box with a flag listed in ``drop_boxes_with`` (``box_dropped/IsGroupOf``, ...); an image left
-  without boxes is rejected (``box_degenerate`` / ``boxes_all_dropped``).
-* A line over ``limits.max_record_bytes`` (``record_too_large``) or holding a NUL byte
-  (``binary_data``: e.g. the zero-filled tail of a preallocated partial download) is
-  rejected at its line, reported by the task of the image its line starts with (bucket 0
-  if none); an image whose rows hold more than ``limits.max_record_bytes`` bytes of the
-  fields read is one ``record_too_large`` at its first line. Details never quote the
-  file's bytes (a label only when it has a label's form, ``/m/0199g``).
-* Blank lines are not rows (``csv/blank_lines``). A UTF-8 BOM on the box CSV or the class
-  list is dropped (:func:`~tio_data.io.readers.strip_utf8_bom`).
-
-So a box CSV's ``read`` count (records + rejects) is its images plus its rejected rows.
-
-Boxes are in the frame of the image file as stored (OpenImages publishes no image size to
-compare with), turned by its EXIF orientation like every other source's.
-
-Options: ``image_ids`` (a JSON list or a text file of ImageIDs, bare or ``openimages.``-
-prefixed, relative to --sources: only those images are read, in every split; ids of other
-image sources, as in TiO's ``test_images.json``, are ignored), ``bucket_mib`` (CSV bytes per
-scan task), ``drop_boxes_with`` (flag columns whose value ``1`` drops a box, e.g.
-``[IsGroupOf]``; default none: TiO's renderer counted every box).
+:class:`~tio_data.core.schema.Detection` per image. The CSVs are big and not sorted by
+image, so each is split into parallel scan tasks by a hash bucket of the ImageID, each
+reading the file in blocks of whole lines with memory bounded by its bucket.
 """
 
 from __future__ import annotations
@@ -449,6 +381,75 @@ def _check_row(row: _Row, classes: ClassList) -> _Box:
 
 @register
 class OpenImagesAdapter(Adapter):
+    """OpenImages box CSVs -> one :class:`Detection` per image, every box with its category.
+
+    Layout read (the recipe's ``path``; images under ``images``, default ``openimages``)::
+
+        {path}/oidv6-train-annotations-bbox.csv   or train-annotations-bbox.csv (the V4/V5 name)
+        {path}/validation-annotations-bbox.csv
+        {path}/test-annotations-bbox.csv
+        {path}/class-descriptions-boxable.csv     V4-V6: no header, ``LabelName,DisplayName``
+          or oidv7-class-descriptions-boxable.csv V7: with that header, disambiguated names
+        {images}/{train,validation,test}/{ImageID}.jpg
+
+    Box CSV columns: ``ImageID, Source, LabelName, Confidence, XMin, XMax, YMin, YMax,
+    IsOccluded, IsTruncated, IsGroupOf, IsDepiction, IsInside``, coordinates normalized (note
+    the order XMin, XMax, YMin, YMax), written by whatever tool made the copy (float noise
+    ``0.8370000000000001``, exponents ``1.9e-05``). ``bbox_labels_600_hierarchy.json`` is not a
+    class list (it repeats labels and has ``Part`` children) and is never read.
+
+    Why the reading is shaped this way:
+
+    * The train CSV is large and, like real subsets, not sorted by ImageID (rows are
+      grouped by label, one image's rows scattered through the file). Each CSV is split
+      into ``ceil(bytes / bucket_mib MiB)`` scan tasks by the first 8 hex digits of the
+      ImageID (``int(id[:8], 16) % n``: stable across runs and library versions, uniform
+      because the ids are hashes). A task reads the file in blocks of whole lines
+      (:func:`~tio_data.io.readers.iter_line_blocks`: a line over ``limits.max_record_bytes`` or
+      holding a NUL byte is refused without being held), parses each block with polars (only
+      the needed columns), keeps the rows of its bucket and sorts them by (ImageID, line): its
+      memory is bounded by one bucket and one block, never by the file or one line, and the
+      tasks run in parallel (README, "Sources read", has the peak memory of a task).
+    * The CSV is read without quoting (no published box CSV quotes a field), so one line is one
+      row and ``line`` in a reject is the line of the file (1-based, the header is line 1);
+      a stray quote makes that row's fields bad instead of swallowing the rest of the file.
+      Bytes that are not UTF-8 are replaced (U+FFFD), so they make one row bad, not the file.
+
+    What a record is, and what is rejected (every data line is exactly one of: a box of a
+    record, a dropped box (counted), a rejected row, a row of a rejected image):
+
+    * A row that cannot be a box is rejected at its line: a field missing (``record_invalid``),
+      a coordinate that is not a number (``box_malformed``), a label not in the class list
+      (``label_unknown``: a class-list mismatch is worth seeing at its position, so it is never
+      dropped silently), NaN/inf (``box_nan``), XMin > XMax or YMin > YMax
+      (``box_inverted``), zero area (``box_zero_area``), a coordinate outside [0, 1] by more than
+      the codec's tolerance (``box_outside_image``; float noise at the border is clamped).
+    * An image whose id is malformed (``image_id_malformed``), whose file is missing or unusable
+      (``image_missing``, ``image_corrupt``, ...) is rejected once, at its first line.
+    * A valid box that quantizes to no region is dropped (``box_dropped/box_degenerate``), as is a
+      box with a flag listed in ``drop_boxes_with`` (``box_dropped/IsGroupOf``, ...); an image left
+      without boxes is rejected (``box_degenerate`` / ``boxes_all_dropped``).
+    * A line over ``limits.max_record_bytes`` (``record_too_large``) or holding a NUL byte
+      (``binary_data``: e.g. the zero-filled tail of a preallocated partial download) is
+      rejected at its line, reported by the task of the image its line starts with (bucket 0
+      if none); an image whose rows hold more than ``limits.max_record_bytes`` bytes of the
+      fields read is one ``record_too_large`` at its first line. Details never quote the
+      file's bytes (a label only when it has a label's form, ``/m/0199g``).
+    * Blank lines are not rows (``csv/blank_lines``). A UTF-8 BOM on the box CSV or the class
+      list is dropped (:func:`~tio_data.io.readers.strip_utf8_bom`).
+
+    So a box CSV's ``read`` count (records + rejects) is its images plus its rejected rows.
+
+    Boxes are in the frame of the image file as stored (OpenImages publishes no image size to
+    compare with), turned by its EXIF orientation like every other source's.
+
+    Options: ``image_ids`` (a JSON list or a text file of ImageIDs, bare or ``openimages.``-
+    prefixed, relative to --sources: only those images are read, in every split; ids of other
+    image sources, as in TiO's ``test_images.json``, are ignored), ``bucket_mib`` (CSV bytes per
+    scan task), ``drop_boxes_with`` (flag columns whose value ``1`` drops a box, e.g.
+    ``[IsGroupOf]``; default none: TiO's renderer counted every box).
+    """
+
     name = "openimages"
     kind = "detection"
     info = SourceInfo(

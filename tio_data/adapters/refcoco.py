@@ -1,57 +1,6 @@
-"""RefCOCO, RefCOCO+ and RefCOCOg adapter: the ``refer`` layout and the hub parquet copies.
-
-Layouts read, one per source folder (a folder holding both is refused, as for the other
-adapters; see ``../shared/spec/sources.md``):
-
-* ``refer`` (the layout of the ``refer`` API): ``refs(unc).p`` (RefCOCO, RefCOCO+) or
-  ``refs(umd).p`` / ``refs(google).p`` (RefCOCOg), a pickled list of refs {``ref_id``,
-  ``ann_id``, ``image_id``, ``category_id``, ``split``, ``sentences`` [{``sent``, ...}],
-  ...}, next to ``instances.json`` (COCO ``images``, ``annotations``, ``categories``). The
-  option ``split_by`` names the refs file (``unc``, ``umd``, ``google``); its default
-  ``auto`` takes the only one, or the standard split of the dataset when there are several:
-  ``unc`` before ``umd`` before ``google`` (RefCOCO's folder also holds ``refs(google).p``;
-  RefCOCOg's standard split is ``umd``).
-* hub copies ``jxu124/refcoco``, ``refcocoplus``, ``refcocog`` as parquet,
-  ``data/{split}-*.parquet``: the ref's columns plus ``bbox`` (pixel xyxy, what TiO trained
-  on), ``raw_anns`` and ``raw_image_info`` (JSON strings of the COCO annotation and image;
-  a ``raw_anns`` holding a list of the image's annotations is read too).
-
-Splits are per ref (``train``, ``val``, ``test``, ``testA``, ``testB``, ``testC``; ``val``
-is normalized to ``validation``, the others are kept). The pipeline knows a source's splits
-from its input files, so :meth:`RefCocoAdapter.discover` reads the refs once and lists the
-refs file once per split it holds: each of those scan tasks reads only the refs of its
-split. A ref whose split is missing or unknown is rejected (``split_invalid``) by the task
-of the first evaluation split, so that its image is kept out of training (it may well be an
-evaluation ref). Hub files name their split; a row whose own ``split`` disagrees is
-``split_inconsistent``.
-
-Memory: a refs pickle is small (RefCOCOg's, the largest, is about 50 MB), so it is loaded
-whole, once at discover time and once per scan task, and only the task's own refs are kept.
-``instances.json`` is large (hundreds of MB, mostly segmentations), so it is streamed
-(:func:`read_coco_tables`) and only what the task's refs point at is kept.
-
-The box of a ref is its annotation's COCO ``[x, y, w, h]`` (pixels) looked up by ``ann_id``;
-the hub's own ``bbox`` must agree with it. Images are COCO train2014, named from
-``image_id`` as ``train2014/COCO_train2014_%012d.jpg`` under the image root (a ref's
-``file_name``, e.g. ``COCO_train2014_000000581857_16.jpg``, names the ref, not a file).
-
-Reject reasons of this adapter besides the shared ones (box, image, text):
-
-* ``file_unreadable``: a refs pickle that is truncated, corrupt, not a list, too large, or
-  that names a Python global (which would run code: :func:`load_refs` refuses it, and no
-  ref of the file is read); a hub parquet file that cannot be read; a ref whose annotation
-  or image entry is missing while ``instances.json`` could not be read whole (the
-  document's damage is the reason, not the ref).
-* ``target_not_found``: no annotation with the ref's ``ann_id``.
-* ``image_info_missing``: no ``images`` entry for the ref's ``image_id`` (no annotated size).
-* ``image_id_inconsistent``: the annotation, the image entry or the hub's
-  ``raw_image_info`` is of another image than the ref.
-* ``annotation_inconsistent``: the ref's ``category_id`` is not its annotation's, or the hub's
-  ``raw_anns`` is another annotation than ``ann_id``.
-* ``box_inconsistent``: the hub's ``bbox`` is not the box of its ``raw_anns``.
-* ``expressions_empty``: the ref has no sentence with text (empty sentences are dropped and
-  counted as ``expression_dropped/empty``).
-* ``split_invalid``, ``split_inconsistent``: see above.
+"""RefCOCO, RefCOCO+ and RefCOCOg adapter: the ``refer`` layout (a refs pickle, read by a
+bounded unpickler that runs nothing, beside a streamed ``instances.json``) and the hub
+parquet copies. Splits are per ref, so a refs file is one scan task per split it holds.
 """
 
 from __future__ import annotations
@@ -483,6 +432,62 @@ def _int_id(value: object, what: str) -> int:
 
 @register
 class RefCocoAdapter(Adapter):
+    """RefCOCO/+/g referring expressions from the ``refer`` layout or the hub parquet copies.
+
+    Layouts read, one per source folder (a folder holding both is refused, as for the other
+    adapters; see ``../shared/spec/sources.md``):
+
+    * ``refer`` (the layout of the ``refer`` API): ``refs(unc).p`` (RefCOCO, RefCOCO+) or
+      ``refs(umd).p`` / ``refs(google).p`` (RefCOCOg), a pickled list of refs {``ref_id``,
+      ``ann_id``, ``image_id``, ``category_id``, ``split``, ``sentences`` [{``sent``, ...}],
+      ...}, next to ``instances.json`` (COCO ``images``, ``annotations``, ``categories``). The
+      option ``split_by`` names the refs file (``unc``, ``umd``, ``google``); its default
+      ``auto`` takes the only one, or the standard split of the dataset when there are several:
+      ``unc`` before ``umd`` before ``google`` (RefCOCO's folder also holds ``refs(google).p``;
+      RefCOCOg's standard split is ``umd``).
+    * hub copies ``jxu124/refcoco``, ``refcocoplus``, ``refcocog`` as parquet,
+      ``data/{split}-*.parquet``: the ref's columns plus ``bbox`` (pixel xyxy, what TiO trained
+      on), ``raw_anns`` and ``raw_image_info`` (JSON strings of the COCO annotation and image;
+      a ``raw_anns`` holding a list of the image's annotations is read too).
+
+    Splits are per ref (``train``, ``val``, ``test``, ``testA``, ``testB``, ``testC``; ``val``
+    is normalized to ``validation``, the others are kept). The pipeline knows a source's splits
+    from its input files, so :meth:`RefCocoAdapter.discover` reads the refs once and lists the
+    refs file once per split it holds: each of those scan tasks reads only the refs of its
+    split. A ref whose split is missing or unknown is rejected (``split_invalid``) by the task
+    of the first evaluation split, so that its image is kept out of training (it may well be an
+    evaluation ref). Hub files name their split; a row whose own ``split`` disagrees is
+    ``split_inconsistent``.
+
+    Memory: a refs pickle is small (tens of MB at most), so it is loaded
+    whole, once at discover time and once per scan task, and only the task's own refs are kept.
+    ``instances.json`` is large (hundreds of MB, mostly segmentations), so it is streamed
+    (:func:`read_coco_tables`) and only what the task's refs point at is kept.
+
+    The box of a ref is its annotation's COCO ``[x, y, w, h]`` (pixels) looked up by ``ann_id``;
+    the hub's own ``bbox`` must agree with it. Images are COCO train2014, named from
+    ``image_id`` as ``train2014/COCO_train2014_%012d.jpg`` under the image root (a ref's
+    ``file_name``, e.g. ``COCO_train2014_000000581857_16.jpg``, names the ref, not a file).
+
+    Reject reasons of this adapter besides the shared ones (box, image, text):
+
+    * ``file_unreadable``: a refs pickle that is truncated, corrupt, not a list, too large, or
+      that names a Python global (which would run code: :func:`load_refs` refuses it, and no
+      ref of the file is read); a hub parquet file that cannot be read; a ref whose annotation
+      or image entry is missing while ``instances.json`` could not be read whole (the
+      document's damage is the reason, not the ref).
+    * ``target_not_found``: no annotation with the ref's ``ann_id``.
+    * ``image_info_missing``: no ``images`` entry for the ref's ``image_id`` (no annotated size).
+    * ``image_id_inconsistent``: the annotation, the image entry or the hub's
+      ``raw_image_info`` is of another image than the ref.
+    * ``annotation_inconsistent``: the ref's ``category_id`` is not its annotation's, or the hub's
+      ``raw_anns`` is another annotation than ``ann_id``.
+    * ``box_inconsistent``: the hub's ``bbox`` is not the box of its ``raw_anns``.
+    * ``expressions_empty``: the ref has no sentence with text (empty sentences are dropped and
+      counted as ``expression_dropped/empty``).
+    * ``split_invalid``, ``split_inconsistent``: see above.
+    """
+
     name = "refcoco"
     kind = "referring_expression"
     info = SourceInfo(
@@ -570,7 +575,7 @@ class RefCocoAdapter(Adapter):
         return found[choice]
 
     def _refer_files(self, path: Path) -> list[InputFile]:
-        """One input file per split of the refs (see the module docstring)."""
+        """One input file per split of the refs (see the class docstring)."""
         if not (self.root / INSTANCES).is_file():
             raise SourceNotFoundError(
                 f"source {self.source!r}: {path.name} needs {INSTANCES} next to it in {self.root}"

@@ -1,8 +1,8 @@
-"""What a source declares about itself besides how it is read, in its adapter module:
-the tasks that render it, the image collections it shows, what the dataset card cites,
-its row of TiO's table. Everything that lists sources derives from these declarations,
-so adding a source touches its adapter, its demo writer and its tests, nothing else
-(``tests/test_source_registry.py`` fails when a registered source lacks one)."""
+"""What a source declares about itself besides how it is read: the tasks that render it,
+the image collections it shows, what the dataset card cites, its row of TiO's table.
+Everything that lists sources derives from these, so adding a source touches its
+adapter, its demo writer and its tests (``tests/test_source_registry.py`` checks it).
+"""
 
 from __future__ import annotations
 

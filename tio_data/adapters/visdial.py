@@ -1,61 +1,7 @@
-"""VisDial v1.0 adapter: ``visdial_1.0_{train,val,test}.json``, one dialog per image.
-
-Layout read (see ``../shared/spec/sources.md``, "VisDial v1.0"), under the source folder::
-
-    visdial_1.0_train.json   {version, split: "train",    data: {questions, answers, dialogs}}
-    visdial_1.0_val.json     {version, split: "val2018",  data: ...}
-    visdial_1.0_test.json    {version, split: "test2018", data: ...}
-    images/VisualDialog_val2018/VisualDialog_val2018_%012d.jpg     (option ``own_images``)
-    images/VisualDialog_test2018/VisualDialog_test2018_%012d.jpg
-
-``questions`` and ``answers`` are lists of strings shared by every dialog of the file; a
-dialog is ``{image_id, caption, dialog: [{question, answer, answer_options, gt_index}]}``
-whose ``question``/``answer`` are indices into them. Train images are COCO 2014, under the
-image folder (recipe ``images``, default ``coco``) as ``train2014/COCO_train2014_%012d.jpg``
-or ``val2014/COCO_val2014_%012d.jpg`` (VisDial 1.0 train uses both COCO folders: the train
-folder is looked at first, as TiO did); their global ids are ``coco.{id}``. Val and test
-images are VisDial's own, ``visdial.{id}``.
-
-Reading: each file is one JSON document, streamed (:func:`iter_json_items`), never loaded
-whole. The document's key order differs between published copies (the real val file has
-``dialogs`` before ``questions``), so the file is read in passes: the top-level ``split``
-(stopping at it), then the question list, then the answer list, into memory (45,237 and
-34,821 short strings in the real files, a few MB), then the dialogs one at a time. Each
-pass parses the document again: for the train file (about 123M numbers, mostly
-``answer_options``) that is the price of not holding it.
-
-What is checked, and the reject reasons (besides the base ones: ``image_missing``,
-``image_id_malformed``, ``text_invalid``, ``text_has_location_token``, ...):
-
-* ``file_unreadable``: the document cannot be parsed to its end (cut short, malformed),
-  at the first dialog that cannot be read, and also every dialog read before that point:
-  the question and answer lists cannot be shown complete (an item of them may be missing
-  or unreadable, which would shift every index after it), so no dialog of a damaged file
-  is used. A top-level ``split`` that disagrees with the file name (``val2018`` in
-  ``visdial_1.0_test.json``) stops the build (:class:`InputDriftError`): a renamed file
-  would put evaluation dialogs into train. A document without ``split`` is read by its
-  file name (counted ``visdial/split_missing``).
-* ``record_invalid``: a question or answer index that is not an integer or is out of the
-  list's range (this is a schema drift when it happens to many dialogs, which the scan's
-  ``limits.max_invalid_share`` turns into a stopped build), a round that is not an object,
-  a round without ``answer`` other than the last round of a test dialog, a ``gt_index``
-  outside ``answer_options``.
-* ``answer_inconsistent``: ``answer_options[gt_index]`` is not ``answer`` (checked where
-  both are present: train and val rounds); the record contradicts itself.
-* ``dialog_empty``: no rounds. ``utterance_empty``: a question or answer that is empty or
-  only spaces. ``caption_empty``: the same for the caption.
-
-Texts are kept as the file has them (after :func:`tio_data.core.text.clean_text`): lower case,
-questions without ``?`` and answers without the final period (the task renderer appends
-them, as TiO does), trailing spaces and non-ASCII characters (``what’s``) included, because
-TiO's renderer uses the strings as they are (``question + '?'``). A test dialog's last
-round has a question and no answer: it is kept, with ``answer=None``.
-
-Files ignored: the companions of the real release in the same folder,
-``*_dense_annotations*.json`` (relevance scores of the val answer options, no dialog text)
-and ``*_crowdsourced*.json`` (VisDialConv, re-collected dialogs for val images: another
-dataset; reading it too would count those images' dialogs twice). Only the three names
-above are inputs.
+"""VisDial v1.0 adapter: ``visdial_1.0_{train,val,test}.json``, one dialog per image. Each
+file is one big JSON document, streamed in passes (the shared question and answer lists,
+then the dialogs) whatever its key order, never loaded whole. Train images are COCO
+photos (``coco.{id}``); val and test images are VisDial's own.
 """
 
 from __future__ import annotations
@@ -124,6 +70,66 @@ class _Unreadable:
 
 @register
 class VisDialAdapter(Adapter):
+    """VisDial v1.0 dialogs: ``visdial_1.0_{train,val,test}.json``, one dialog per image.
+
+    Layout read (see ``../shared/spec/sources.md``, "VisDial v1.0"), under the source folder::
+
+        visdial_1.0_train.json   {version, split: "train",    data: {questions, answers, dialogs}}
+        visdial_1.0_val.json     {version, split: "val2018",  data: ...}
+        visdial_1.0_test.json    {version, split: "test2018", data: ...}
+        images/VisualDialog_val2018/VisualDialog_val2018_%012d.jpg     (option ``own_images``)
+        images/VisualDialog_test2018/VisualDialog_test2018_%012d.jpg
+
+    ``questions`` and ``answers`` are lists of strings shared by every dialog of the file; a
+    dialog is ``{image_id, caption, dialog: [{question, answer, answer_options, gt_index}]}``
+    whose ``question``/``answer`` are indices into them. Train images are COCO 2014, under the
+    image folder (recipe ``images``, default ``coco``) as ``train2014/COCO_train2014_%012d.jpg``
+    or ``val2014/COCO_val2014_%012d.jpg`` (VisDial 1.0 train uses both COCO folders: the train
+    folder is looked at first, as TiO did); their global ids are ``coco.{id}``. Val and test
+    images are VisDial's own, ``visdial.{id}``.
+
+    Reading: each file is one JSON document, streamed (:func:`iter_json_items`), never loaded
+    whole. The document's key order differs between published copies (the real val file has
+    ``dialogs`` before ``questions``), so the file is read in passes: the top-level ``split``
+    (stopping at it), then the question list, then the answer list, into memory (tens of
+    thousands of short strings), then the dialogs one at a time. Each pass parses the
+    document again (the train file is mostly the numbers of ``answer_options``): that is the
+    price of not holding it.
+
+    What is checked, and the reject reasons (besides the base ones: ``image_missing``,
+    ``image_id_malformed``, ``text_invalid``, ``text_has_location_token``, ...):
+
+    * ``file_unreadable``: the document cannot be parsed to its end (cut short, malformed),
+      at the first dialog that cannot be read, and also every dialog read before that point:
+      the question and answer lists cannot be shown complete (an item of them may be missing
+      or unreadable, which would shift every index after it), so no dialog of a damaged file
+      is used. A top-level ``split`` that disagrees with the file name (``val2018`` in
+      ``visdial_1.0_test.json``) stops the build (:class:`InputDriftError`): a renamed file
+      would put evaluation dialogs into train. A document without ``split`` is read by its
+      file name (counted ``visdial/split_missing``).
+    * ``record_invalid``: a question or answer index that is not an integer or is out of the
+      list's range (this is a schema drift when it happens to many dialogs, which the scan's
+      ``limits.max_invalid_share`` turns into a stopped build), a round that is not an object,
+      a round without ``answer`` other than the last round of a test dialog, a ``gt_index``
+      outside ``answer_options``.
+    * ``answer_inconsistent``: ``answer_options[gt_index]`` is not ``answer`` (checked where
+      both are present: train and val rounds); the record contradicts itself.
+    * ``dialog_empty``: no rounds. ``utterance_empty``: a question or answer that is empty or
+      only spaces. ``caption_empty``: the same for the caption.
+
+    Texts are kept as the file has them (after :func:`tio_data.core.text.clean_text`): lower case,
+    questions without ``?`` and answers without the final period (the task renderer appends
+    them, as TiO does), trailing spaces and non-ASCII characters (``what’s``) included, because
+    TiO's renderer uses the strings as they are (``question + '?'``). A test dialog's last
+    round has a question and no answer: it is kept, with ``answer=None``.
+
+    Files ignored: the companions of the real release in the same folder,
+    ``*_dense_annotations*.json`` (relevance scores of the val answer options, no dialog text)
+    and ``*_crowdsourced*.json`` (VisDialConv, re-collected dialogs for val images: another
+    dataset; reading it too would count those images' dialogs twice). Only the three names
+    above are inputs.
+    """
+
     name = "visdial"
     kind = "visual_dialog"
     info = SourceInfo(
