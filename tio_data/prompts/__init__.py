@@ -1,13 +1,7 @@
-"""The prompt renderer: TiO's prompt language (spec §2-§4), in one place.
-
-Every instruction string TiO was trained on lives in this package and nowhere else;
-adapters hand over records, never prompt text.
-
-* :mod:`.core`: TiO's string builder (:func:`make_text_pair`, spec §2, §3).
-* :mod:`.base`: the task contract (:class:`TaskRenderer`: kind, styles, draw,
-  expand, render), :class:`Draw`, and the registry (:func:`get_task`).
-* one module per family of tasks, each registering its tasks when imported (every
-  module of the package is imported): :mod:`.games` (GuessWhat?!, InViG), ...
+"""The prompt renderer: TiO's prompt language (spec §2-§4), in one place. Every instruction
+string TiO was trained on lives in this package and nowhere else; adapters hand over
+records, never prompt text. :mod:`.core` is TiO's string builder, :mod:`.base` the task
+contract and registry, and each other module a family of tasks, registered on import.
 """
 
 from __future__ import annotations

@@ -1,17 +1,7 @@
-"""The task contract and the task registry.
-
-A task renders one kind of record (``kind``, e.g. ``grounding_game``); which sources it
-renders is the adapters' to say (``SourceInfo.tasks``: a GuessWhat?! dialog and an InViG
-dialog are both grounding games, but each has its own tasks). For a record it can:
-
-* :meth:`TaskRenderer.draw` TiO's training-time choice (style by weight, then whatever
-  the style draws: a turn, an expression, a category and its count) from a seeded
-  generator the caller makes;
-* :meth:`TaskRenderer.expand` every valid choice (the recipe's ``draw: expand``);
-* :meth:`TaskRenderer.render` the (source, target) text of one :class:`Draw`.
-
-A renderer is a pure function of ``(record, draw, options)``: no randomness of its own,
-no I/O.
+"""The task contract and the task registry. A task renders one kind of record (``kind``);
+which sources it renders is the adapters' to say (``SourceInfo.tasks``). A renderer is a
+pure function of ``(record, draw, options)``: no randomness of its own, no I/O, so a
+sample is fixed by its seeded draw.
 """
 
 from __future__ import annotations
@@ -82,7 +72,17 @@ class Rendering:
 
 
 class TaskRenderer(ABC):
-    """One task of spec §4. Subclasses declare their kind and styles."""
+    """One task of spec §4. Subclasses declare their kind and styles. For a record a task can:
+
+    * :meth:`TaskRenderer.draw` TiO's training-time choice (style by weight, then whatever
+      the style draws: a turn, an expression, a category and its count) from a seeded
+      generator the caller makes;
+    * :meth:`TaskRenderer.expand` every valid choice (the recipe's ``draw: expand``);
+    * :meth:`TaskRenderer.render` the (source, target) text of one :class:`Draw`.
+
+    A renderer is a pure function of ``(record, draw, options)``: no randomness of its own,
+    no I/O.
+    """
 
     name: ClassVar[str]
     kind: ClassVar[RecordKind]

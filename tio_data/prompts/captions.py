@@ -1,9 +1,6 @@
-"""Caption tasks of caption sources (spec §4): ``cc_sbu_align_caption``.
-
-TiO's ``DataPrompt.cc_sbu_align_caption`` (``tio_core/utils/prompt.py`` of ``jxu124/TiO``)
-passes ``[instruction, caption]`` to its builder agent-first: an empty context and the caption
-as the target. Two instructions of weight 1. (VisDial's caption task renders VisDial records
-and lives with the VisDial tasks.)
+"""Caption tasks of caption sources (spec §4): ``cc_sbu_align_caption``, as TiO's
+``DataPrompt.cc_sbu_align_caption`` renders it: agent-first over ``[instruction, caption]``
+(an empty context, the caption as the target), two instructions of weight 1.
 """
 
 from __future__ import annotations

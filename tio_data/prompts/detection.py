@@ -1,55 +1,6 @@
-"""The OpenImages tasks (spec §4): TiO's detection styles, and the existence question.
-
-Both render a :class:`~tio_data.core.schema.Detection` (every box of an image with its category)
-through :class:`DetectionView`: the record's distinct categories, sorted, and per category
-its boxes as location tokens, sorted by TiO's key ``x1 * 100 + y1`` on normalized
-coordinates (TiO's last OpenImages code sorts the normalized boxes of its records; ties keep
-the record's order).
-
-Absent categories come from the source's vocabulary (the boxable display names,
-``RenderOptions.vocabularies[source]``), which only ``render`` receives: a draw cannot name
-one by its index. A draw therefore carries a 32-bit *ticket* ``t``, and the absent category
-is ``absent[t * len(absent) >> 32]`` of the vocabulary minus the record's categories, in
-vocabulary order: uniform up to ``len(absent) / 2**32`` (about 1e-7), fixed by the draw, and
-the same on every run. (If ``draw``/``expand`` received the vocabulary, the choice could hold
-the index itself.)
-
-Choices (``Draw.choice``), per style of ``openimages_detection``:
-
-=====  ===========  ===================================  =================================
-style  name         choice                               TiO
-=====  ===========  ===================================  =================================
-0      any_k        ``(c, k, i_1, ..., i_k)``            k uniform in 1..num, boxes drawn
-                                                         with replacement, in draw order
-1      any_more     ``(c, m)``                           m uniform in num+1..num+4
-2      where        ``(c,)``
-3      how_many     ``(c,)``
-4      absent       ``(ticket,)``
-=====  ===========  ===================================  =================================
-
-``c`` is the index of the category in the record's sorted distinct categories (TiO draws it
-uniformly among them), ``i_j`` index the category's sorted boxes.
-
-``expand`` (every valid draw, at most :data:`MAX_EXPANDED_INTS` integers of choices): per
-category, style 0 for every k in 1..num with the first k sorted boxes (drawing the same box
-twice is a training-time accident, not a distinct answer), style 1 for every m in
-num+1..num+4, styles 2 and 3 once; style 4 once, with a ticket derived from the record's
-uid. ``openimages_existence`` expands to one positive per category and as many negatives,
-whose tickets are spread evenly so that they name distinct absent categories while the
-vocabulary has enough of them.
-
-Cost: ``draw``, ``render``, the renderability check and a draw's probability are linear in
-the record's boxes (computed from the per-category counts, never from the expansion), so
-``draw: random`` renders an image of any number of boxes the adapter admits (its rows are
-bounded by ``limits.max_record_bytes``); only ``draw: expand`` enumerates, and refuses a
-record whose enumeration would exceed :data:`MAX_EXPANDED_INTS`.
-
-The existence question (spec §4, "Existence question"): its wording is the recipe's
-(``RenderOptions.extra["existence"]``, fields ``question``, ``yes``, ``no``, each may use
-``{category}``; the recipe's ``existence`` section, checked when the recipe loads);
-:data:`EXISTENCE_DEFAULTS` (the recipe's defaults too: the paper's
-``Is there a [OBJ]?``, lower-cased like every TiO text). The question is the instruction and
-the context is empty, as in TiO's detection tasks.
+"""The OpenImages tasks (spec §4): TiO's five detection styles, and the existence question.
+Both render a :class:`~tio_data.core.schema.Detection` (every box of an image with its
+category) through :class:`DetectionView`, in TiO's order, so that the prompts are TiO's.
 """
 
 from __future__ import annotations
@@ -83,7 +34,10 @@ EXISTENCE_DEFAULTS: Mapping[str, str] = {
 
 @dataclass(frozen=True)
 class DetectionView:
-    """What the OpenImages tasks render from (see the module docstring)."""
+    """What the OpenImages tasks render from: the record's distinct categories, sorted, and
+    per category its boxes as location tokens, sorted by TiO's key ``x1 * 100 + y1`` on
+    normalized coordinates (TiO's last OpenImages code sorts the normalized boxes of its
+    records; ties keep the record's order)."""
 
     categories: tuple[str, ...]  # distinct display names, sorted
     regions: tuple[tuple[str, ...], ...]  # per category: its boxes' tokens, in TiO's order
@@ -157,7 +111,16 @@ def spoken(category: str) -> str:
 def absent_category(
     record: Detection, view: DetectionView, ticket: int, options: RenderOptions
 ) -> str:
-    """The vocabulary category a ticket names among those absent from the record."""
+    """The vocabulary category a ticket names among those absent from the record.
+
+    Absent categories come from the source's vocabulary (the boxable display names,
+    ``RenderOptions.vocabularies[source]``), which only ``render`` receives: a draw cannot name
+    one by its index. A draw therefore carries a 32-bit *ticket* ``t``, and the absent category
+    is ``absent[t * len(absent) >> 32]`` of the vocabulary minus the record's categories, in
+    vocabulary order: uniform up to ``len(absent) / 2**32`` (about 1e-7), fixed by the draw, and
+    the same on every run. (If ``draw``/``expand`` received the vocabulary, the choice could hold
+    the index itself.)
+    """
     vocabulary = options.vocabularies.get(record.source)
     if vocabulary is None:
         raise RenderError(
@@ -197,7 +160,38 @@ def _listed(head: str, regions: Sequence[str]) -> str:
 
 @register_task
 class OpenImagesDetection(TaskRenderer):
-    """TiO's ``openimages_detection``: five styles over one category of the image."""
+    """TiO's ``openimages_detection``: five styles over one category of the image.
+
+    Choices (``Draw.choice``), per style of ``openimages_detection``:
+
+    =====  ===========  ===================================  =================================
+    style  name         choice                               TiO
+    =====  ===========  ===================================  =================================
+    0      any_k        ``(c, k, i_1, ..., i_k)``            k uniform in 1..num, boxes drawn
+                                                             with replacement, in draw order
+    1      any_more     ``(c, m)``                           m uniform in num+1..num+4
+    2      where        ``(c,)``
+    3      how_many     ``(c,)``
+    4      absent       ``(ticket,)``
+    =====  ===========  ===================================  =================================
+
+    ``c`` is the index of the category in the record's sorted distinct categories (TiO draws it
+    uniformly among them), ``i_j`` index the category's sorted boxes.
+
+    ``expand`` (every valid draw, at most :data:`MAX_EXPANDED_INTS` integers of choices): per
+    category, style 0 for every k in 1..num with the first k sorted boxes (drawing the same box
+    twice is a training-time accident, not a distinct answer), style 1 for every m in
+    num+1..num+4, styles 2 and 3 once; style 4 once, with a ticket derived from the record's
+    uid. ``openimages_existence`` expands to one positive per category and as many negatives,
+    whose tickets are spread evenly so that they name distinct absent categories while the
+    vocabulary has enough of them.
+
+    Cost: ``draw``, ``render``, the renderability check and a draw's probability are linear in
+    the record's boxes (computed from the per-category counts, never from the expansion), so
+    ``draw: random`` renders an image of any number of boxes the adapter admits (its rows are
+    bounded by ``limits.max_record_bytes``); only ``draw: expand`` enumerates, and refuses a
+    record whose enumeration would exceed :data:`MAX_EXPANDED_INTS`.
+    """
 
     name = "openimages_detection"
     kind = "detection"
@@ -334,7 +328,15 @@ def existence_templates(options: RenderOptions) -> dict[str, str]:
 
 @register_task
 class OpenImagesExistence(TaskRenderer):
-    """Is there a {category}? A category of the image (yes) or an absent boxable one (no)."""
+    """Is there a {category}? A category of the image (yes) or an absent boxable one (no).
+
+    The existence question (spec §4, "Existence question"): its wording is the recipe's
+    (``RenderOptions.extra["existence"]``, fields ``question``, ``yes``, ``no``, each may use
+    ``{category}``; the recipe's ``existence`` section, checked when the recipe loads);
+    :data:`EXISTENCE_DEFAULTS` (the recipe's defaults too: the paper's
+    ``Is there a [OBJ]?``, lower-cased like every TiO text). The question is the instruction and
+    the context is empty, as in TiO's detection tasks.
+    """
 
     name = "openimages_existence"
     kind = "detection"

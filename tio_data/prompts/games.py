@@ -1,11 +1,7 @@
 """The interactive-grounding tasks (spec §4): GuessWhat?! and InViG question, answer and
-grounding, with their stop-question styles.
-
-They render a :class:`~tio_data.core.schema.GroundingGame` through its flat dialog
-(:class:`DialogText`: the utterances as TiO's preparation gives them, and the target's
-location tokens). The dialog-level functions (:meth:`DialogTask.turns`,
-:meth:`DialogTask.render_dialog`, :func:`draw_style_and_turn`, :func:`expand`) are what
-the golden and property tests check against TiO's code.
+grounding, with their stop-question styles, rendered from a game's flat dialog
+(:class:`DialogText`). The dialog-level functions are what the golden and property tests
+check against TiO's code.
 """
 
 from __future__ import annotations

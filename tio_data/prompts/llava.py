@@ -1,23 +1,6 @@
-"""The LLaVA tasks (spec §4): one task per file of ``LLaVA-Instruct-150K``.
-
-They render a :class:`~tio_data.core.schema.Conversation` as TiO's prompt code does
-(``DataPrompt.llava_*`` in ``tio_core/utils/prompt.py`` of ``jxu124/TiO``), over the flat
-list of turns ``q1, a1, q2, a2, ...`` (``<image>`` markers already removed by the adapter):
-
-* ``llava_instruct_150k``, ``llava_conversation_58k``: the instruction
-  ``answer the question.`` put before the turns, human-first, a random turn from 0: the
-  target is the ``turn``-th assistant answer, the context every turn before it;
-* ``llava_complex_reasoning_77k``, ``llava_detail_23k``: the first human turn *is* the
-  instruction (TiO passes the flat turns to its builder with no instruction of its own),
-  agent-first over the rest, the whole conversation: the target is the last assistant
-  turn, the context the turns between (empty for a one-question record, the usual case).
-
-Each task renders only the records of the file it is named after (``Conversation.subset``).
-A recipe only says which adapter a source uses, not which file, so a task given a source
-that reads another file is refused by :meth:`LlavaTask.source_problem` (for the build to
-call before any work) and, failing that, by the first record it sees: a
-:class:`SubsetMismatchError` stops the build, rather than every record being rejected for a
-reason that is not theirs.
+"""The LLaVA tasks (spec §4): one task per file of ``LLaVA-Instruct-150K``, rendering a
+:class:`~tio_data.core.schema.Conversation` as TiO's prompt code does (``DataPrompt.llava_*``
+in ``tio_core/utils/prompt.py`` of ``jxu124/TiO``), each only on the records of its file.
 """
 
 from __future__ import annotations
@@ -46,7 +29,23 @@ class SubsetMismatchError(TioDataError, ValueError):
 
 
 class LlavaTask(TurnTask):
-    """A task over the conversations of one LLaVA file (``subset``)."""
+    """A task over the conversations of one LLaVA file (``subset``).
+
+    * ``llava_instruct_150k``, ``llava_conversation_58k``: the instruction
+      ``answer the question.`` put before the turns, human-first, a random turn from 0: the
+      target is the ``turn``-th assistant answer, the context every turn before it;
+    * ``llava_complex_reasoning_77k``, ``llava_detail_23k``: the first human turn *is* the
+      instruction (TiO passes the flat turns to its builder with no instruction of its own),
+      agent-first over the rest, the whole conversation: the target is the last assistant
+      turn, the context the turns between (empty for a one-question record, the usual case).
+
+    Each task renders only the records of the file it is named after (``Conversation.subset``).
+    A recipe only says which adapter a source uses, not which file, so a task given a source
+    that reads another file is refused by :meth:`LlavaTask.source_problem` (for the build to
+    call before any work) and, failing that, by the first record it sees: a
+    :class:`SubsetMismatchError` stops the build, rather than every record being rejected for a
+    reason that is not theirs.
+    """
 
     kind = "conversation"
     styles = (Style(0, "default", 1),)

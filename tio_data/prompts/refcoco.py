@@ -1,20 +1,5 @@
-"""The RefCOCO-family tasks (spec §4): describe a region, and find the region an
-expression describes.
-
-Both render a :class:`~tio_data.core.schema.ReferringExpression` through one of its expressions,
-chosen as TiO's code does it: ``random.choice(features['captions'])``, uniform over the
-ref's sentences, before the (single) style is drawn. The chosen index is the draw's
-``choice`` (``Draw(style, 0, choice=(expression_index,))``), so keys say which expression a
-sample holds; ``draw: expand`` emits one draw per expression, in order.
-
-Turns, as TiO's ``make_text_pair`` gives them (spec §3), always turn 0:
-
-* ``refcoco_caption``: agent-first over ``[expression]``: ``max_turn = 2 // 2 - 1 = 0``, the
-  target is ``d[1]``, the context ``d[1:1]`` is empty (``#context: ""``), and the
-  referred box is the ``#region:``.
-* ``refcoco_grounding``: human-first over ``[expression, "region: {box}"]``:
-  ``max_turn = (3 - 1) // 2 - 1 = 0``, the target is ``d[2]`` (the region) and the context
-  is the one human utterance ``human: {expression}``; no ``#region:``.
+"""The RefCOCO-family tasks (spec §4): describe a region, and find the region an expression
+describes, over one of the ref's expressions chosen as TiO's code does.
 """
 
 from __future__ import annotations
@@ -37,7 +22,23 @@ from tio_data.prompts.core import RenderError, make_text_pair
 
 
 class _ReferringTask(TaskRenderer):
-    """A task over one expression of a referred object; one style, turn 0."""
+    """A task over one expression of a referred object; one style, turn 0.
+
+    Both tasks render a :class:`~tio_data.core.schema.ReferringExpression` through one of its
+    expressions, chosen as TiO's code does it: ``random.choice(features['captions'])``, uniform over
+    the ref's sentences, before the (single) style is drawn. The chosen index is the draw's
+    ``choice`` (``Draw(style, 0, choice=(expression_index,))``), so keys say which expression a
+    sample holds; ``draw: expand`` emits one draw per expression, in order.
+
+    Turns, as TiO's ``make_text_pair`` gives them (spec §3), always turn 0:
+
+    * ``refcoco_caption``: agent-first over ``[expression]``: ``max_turn = 2 // 2 - 1 = 0``, the
+      target is ``d[1]``, the context ``d[1:1]`` is empty (``#context: ""``), and the
+      referred box is the ``#region:``.
+    * ``refcoco_grounding``: human-first over ``[expression, "region: {box}"]``:
+      ``max_turn = (3 - 1) // 2 - 1 = 0``, the target is ``d[2]`` (the region) and the context
+      is the one human utterance ``human: {expression}``; no ``#region:``.
+    """
 
     kind = "referring_expression"
     styles = (Style(0, "default", 1),)

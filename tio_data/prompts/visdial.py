@@ -1,27 +1,7 @@
-"""The VisDial tasks (spec §4): ask the next question, answer the question, caption.
-
-They render a :class:`~tio_data.core.schema.VisualDialog` exactly as TiO's prompt code does
-(``DataPrompt.visdial_question`` / ``visdial_answer`` / ``visdial_caption`` in TiO's
-``tio_core/utils/prompt.py``, read in its repository ``jxu124/TiO``):
-
-* the flat list is ``[q + "?", a + "."]`` for every round (:func:`visdial_utterances`):
-  the texts as the file has them (no strip, so a question stored as ``"what time of day
-  is "`` becomes ``"what time of day is ?"``, as in TiO), the caption not included;
-* ``visdial_question`` is agent-first over it with a random turn from 0 (the model asks),
-  ``visdial_answer`` human-first with a random turn from 0 (the model answers);
-* ``visdial_caption`` has two styles of weight 1 and an empty context.
-
-That code read the hub copy ``jxu124/visdial`` (``image``, ``caption``, ``dialog`` as
-question/answer pairs; config ``training.yml``: ``visdial_question 1, visdial_answer 1,
-visdial_caption 0.2``). An older converter in TiO's history (``utils/convert_datasets.py``)
-capitalized the texts, added a caption sentence and dropped the last round; it is not what
-the released prompts render, and is not followed.
-
-TiO trained on the train split only, where every round has an answer. The last round of a
-test dialog has none (``answer=None``): its question is kept, without an answer after it,
-so ``visdial_question`` may end on it and ``visdial_answer`` never targets it (human-first,
-the turn range stops at the last answer). TiO's own code would fail on such a round
-(``None + '.'``); this is the reading that keeps its turn arithmetic unchanged.
+"""The VisDial tasks (spec §4): ask the next question, answer the question, caption. They
+render a :class:`~tio_data.core.schema.VisualDialog` exactly as TiO's released prompt code
+does (``DataPrompt.visdial_*`` in ``tio_core/utils/prompt.py`` of ``jxu124/TiO``), not as
+an older converter in its history did.
 """
 
 from __future__ import annotations
@@ -53,7 +33,27 @@ def visdial_utterances(record: VisualDialog) -> tuple[str, ...]:
 
 
 class _DialogTurnTask(TurnTask):
-    """One instruction over the flat dialog, the turn drawn from ``[0, max_turn]``."""
+    """One instruction over the flat dialog, the turn drawn from ``[0, max_turn]``.
+
+    * the flat list is ``[q + "?", a + "."]`` for every round (:func:`visdial_utterances`):
+      the texts as the file has them (no strip, so a question stored as ``"what time of day
+      is "`` becomes ``"what time of day is ?"``, as in TiO), the caption not included;
+    * ``visdial_question`` is agent-first over it with a random turn from 0 (the model asks),
+      ``visdial_answer`` human-first with a random turn from 0 (the model answers);
+    * ``visdial_caption`` has two styles of weight 1 and an empty context.
+
+    That code read the hub copy ``jxu124/visdial`` (``image``, ``caption``, ``dialog`` as
+    question/answer pairs; config ``training.yml``: ``visdial_question 1, visdial_answer 1,
+    visdial_caption 0.2``). An older converter in TiO's history (``utils/convert_datasets.py``)
+    capitalized the texts, added a caption sentence and dropped the last round; it is not what
+    the released prompts render, and is not followed.
+
+    TiO trained on the train split only, where every round has an answer. The last round of a
+    test dialog has none (``answer=None``): its question is kept, without an answer after it,
+    so ``visdial_question`` may end on it and ``visdial_answer`` never targets it (human-first,
+    the turn range stops at the last answer). TiO's own code would fail on such a round
+    (``None + '.'``); this is the reading that keeps its turn arithmetic unchanged.
+    """
 
     kind = "visual_dialog"
     styles = (Style(0, "default", 1),)
