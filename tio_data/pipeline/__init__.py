@@ -1,9 +1,7 @@
-"""The build: scan → images → plan → write → finalize, resumable and deterministic.
-
-Scan, images and write are lists of tasks, each a pure function of (context, task index) that
-writes its own outputs and a completion marker last; plan and finalize are single
-steps in the driver. Rerunning a killed build with the same arguments skips every
-finished task; rerunning a finished build does nothing.
+"""The build: scan → images → plan → write → finalize, resumable and deterministic. Each
+stage is a list of tasks (pure functions of context and task index that write their own
+outputs and a completion marker last) or a single step in the driver, so rerunning a
+killed build skips every finished task.
 """
 
 from __future__ import annotations

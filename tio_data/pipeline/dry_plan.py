@@ -1,15 +1,6 @@
-"""``tio-data plan``: what a build would make, without writing a shard.
-
-It runs the build's own first two stages (scan, then the mixing plan) and reports from
-their outputs, so its counts are the build's by construction, not an estimate: records
-per source and split, rejects by reason, exclusions, samples per split/source/task,
-images. The scan is the real one, which reads, hashes and decodes every image (image
-rejects are counted); on the demo sources that takes seconds (see the README).
-
-With ``out`` the scan and plan stay in ``OUT/.work``, under the same rules as a build's
-(lock, fingerprint, resume), so a ``tio-data build`` with the same arguments resumes
-from them and only writes shards. Without it they go to a temporary folder, deleted
-afterwards.
+"""``tio-data plan``: what a build would make, without writing a shard. It runs the build's
+own scan and mixing plan and reports from their outputs, so its counts are the build's by
+construction, not an estimate.
 """
 
 from __future__ import annotations
@@ -61,7 +52,13 @@ def run_plan(
     does, so that image rejects are counted and a build can resume from the scan;
     without it the scan reads headers only (no pixel decoded), which is what makes a plan
     fast, at the price of not seeing corrupt pixel data. A plan runs on the local
-    executor; ``fields`` replace the options' fields by name."""
+    executor; ``fields`` replace the options' fields by name.
+
+    With ``out`` the scan and plan stay in ``OUT/.work``, under the same rules as a build's
+    (lock, fingerprint, resume), so a ``tio-data build`` with the same arguments resumes
+    from them and only writes shards. Without it they go to a temporary folder, deleted
+    afterwards.
+    """
     opts = BuildOptions.of(options, **fields)
     if decode is None:
         decode = out is not None

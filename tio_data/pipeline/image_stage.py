@@ -1,25 +1,8 @@
 """Stage 2 of 5 (scan, images, plan, write, finalize), images: verify, transform and encode
-each distinct image once.
-
-Between the scan and the draw. Its work is every distinct image (by the sha256 of the
-source bytes) of every record a recipe split may draw from: the plan's pools (records of
-that split, first seen, not excluded as evaluation images). Images of records no split
-can draw (an evaluation split that is not an output, a source the recipe keeps only for
-its evaluation images) are never decoded. It runs before the draw, not after it, so that
-a record whose image is refused is a reject at its record's position and leaves its pool
-before ``n = int(p * count)`` is taken: TiO's totals (multiples of 512) hold, with no
-shortfall.
-
-The driver lists the work (``wanted.arrow``: one row per distinct image, the first record
-that shows it giving the path, sorted by sha256); the tasks are fixed slices of that list
-(:data:`IMAGES_PER_TASK`), so their outputs do not depend on the number of workers. Each
-task reads an image, checks its bytes are those the scan hashed, verifies it (a full or
-reduced-size decode, or the header alone: ``images.verify``), applies EXIF orientation
-and colour conversion, optionally resizes, encodes once
-(:func:`tio_data.core.images.prepare_shard_image`), and appends the JPEG to its pack file,
-with an index row (offset, length, sha256, sizes) or the reason it was refused. The
-driver then merges the task indexes into one table, sorted by source sha256, that the
-write stage looks images up in: writing a shard only copies bytes.
+each distinct image once. It runs before the draw, on the images of every record a split
+may draw from, so that a record whose image is refused is a reject at its own position
+and leaves its pool before ``n = int(p * count)`` is taken: TiO's totals hold, with no
+shortfall, and writing a shard only copies bytes.
 """
 
 from __future__ import annotations
@@ -86,7 +69,19 @@ INDEX_SCHEMA = pa.schema(
 
 def list_wanted(ctx: BuildContext, a: Analysis) -> int:
     """Write ``wanted.arrow`` from the pools of ``a`` (the plan's own analysis), once: a
-    rerun reuses it; returns the number of tasks."""
+    rerun reuses it; returns the number of tasks.
+
+    The driver lists the work (``wanted.arrow``: one row per distinct image, the first record
+    that shows it giving the path, sorted by sha256); the tasks are fixed slices of that list
+    (:data:`IMAGES_PER_TASK`), so their outputs do not depend on the number of workers. Each
+    task reads an image, checks its bytes are those the scan hashed, verifies it (a full or
+    reduced-size decode, or the header alone: ``images.verify``), applies EXIF orientation
+    and colour conversion, optionally resizes, encodes once
+    (:func:`tio_data.core.images.prepare_shard_image`), and appends the JPEG to its pack file,
+    with an index row (offset, length, sha256, sizes) or the reason it was refused. The
+    driver then merges the task indexes into one table, sorted by source sha256, that the
+    write stage looks images up in: writing a shard only copies bytes.
+    """
     wd = ctx.workdir
     if not wd.images_wanted.exists():
         pools = pool_rows(ctx, a)

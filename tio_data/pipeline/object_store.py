@@ -1,43 +1,9 @@
-"""Output to an object store: ``tio-data build --out s3://bucket/prefix``.
-
-A build cannot write shards into S3 as it goes (a task renames its outputs into place,
-and an object store has no rename), so it is built whole into a local **staging
-folder** with the local rules of :mod:`tio_data.pipeline.outdir` (lock, resume from
-``.work`` done markers), then **published**: every file of the finished build is
-uploaded as one object (one PUT, or a multipart upload for big files: S3 shows an
-object only once it is complete, never a part of it under its final name), and
-``manifest.json`` last, so a prefix without a manifest is not a finished build,
-exactly as locally. The staging folder needs the local disk of a local build: the
-finished output plus ``.work`` while it is built (1.24x the output on the ivg demo at
-scale 8); it is removed after the upload unless ``--keep-staging`` or ``--keep-work``.
-
-The destination's rules mirror the output folder's, decided by its own records:
-
-* ``.tio-data.publish.json`` (written before the first file) lists the files an
-  unfinished publish uploads, with their size and sha256, and the build's fingerprint;
-  ``manifest.json`` lists a finished build. Objects neither lists are foreign: a prefix
-  holding one is refused, and nothing is ever deleted that they do not list.
-* Resume: an object already there with the local file's size and sha256 (kept in the
-  object's metadata, ``x-amz-meta-sha256``) is not uploaded again; a rerun after a kill
-  uploads what is missing or different, then the manifest. Incomplete multipart uploads
-  a kill left under the prefix are aborted.
-* A prefix holding a finished build with another fingerprint is refused unless
-  ``--overwrite``, which deletes only what that build listed, manifest first (copied
-  aside to ``.manifest.json.deleting``, deleted last: an interrupted deletion never
-  leaves a prefix that looks finished, and the next run finishes it). The old build
-  stays intact until the new one is built and about to be published.
-* One writer per prefix. S3 has no flock: ``.tio-data.lock`` (host, boot id, pid, a
-  token) is created with a conditional PUT (``If-None-Match: *``) before the build
-  starts and refreshed every :data:`HEARTBEAT_S` seconds; a second build refuses it
-  unless it is stale (its writer on this machine is dead, or it was not refreshed for
-  :data:`STALE_AFTER_S`). Before the manifest goes up the writer checks the lock is still
-  its own. Two writers that bypass this (another tool, a clock far off) are not detected.
-
-Only ``s3://`` (and ``s3a://``) through s3fs are remote destinations; ``file://`` URLs
-are local folders and take the local path. Credentials and endpoint come from where
-boto finds them (``AWS_*`` variables, ``~/.aws``, ``AWS_ENDPOINT_URL_S3``) or from
-``--storage-options`` (JSON, passed to ``s3fs.S3FileSystem``). A local ``--out`` never
-imports fsspec or s3fs.
+"""Output to an object store: ``tio-data build --out s3://bucket/prefix``. An object store
+has no rename, so a build is built whole into a local staging folder under the local
+folder's rules, then published: every file uploaded as one object, ``manifest.json``
+last, so a prefix without a manifest is not a finished build, exactly as locally. The
+destination's own records decide what is ours, what resumes and who writes
+(:func:`build_to_url`). Only ``s3://`` goes through s3fs; a local ``--out`` never imports it.
 """
 
 from __future__ import annotations
@@ -397,8 +363,15 @@ def _pid_alive(pid: int) -> bool:
 
 
 class RemoteLock:
-    """``.tio-data.lock`` under the prefix for a whole build and publish (see the module
-    docstring: one writer per prefix, stale after a dead writer or no heartbeat)."""
+    """``.tio-data.lock`` under the prefix for a whole build and publish.
+
+    One writer per prefix. S3 has no flock: ``.tio-data.lock`` (host, boot id, pid, a
+    token) is created with a conditional PUT (``If-None-Match: *``) before the build
+    starts and refreshed every :data:`HEARTBEAT_S` seconds; a second build refuses it
+    unless it is stale (its writer on this machine is dead, or it was not refreshed for
+    :data:`STALE_AFTER_S`). Before the manifest goes up the writer checks the lock is still
+    its own. Two writers that bypass this (another tool, a clock far off) are not detected.
+    """
 
     def __init__(self, store: Store) -> None:
         self.store = store
@@ -547,6 +520,25 @@ def _record(data: bytes | None) -> dict[str, Any] | None:
 
 @dataclass(frozen=True)
 class RemoteContents:
+    """What a destination prefix holds.
+
+    The destination's rules mirror the output folder's, decided by its own records:
+
+    * ``.tio-data.publish.json`` (written before the first file) lists the files an
+      unfinished publish uploads, with their size and sha256, and the build's fingerprint;
+      ``manifest.json`` lists a finished build. Objects neither lists are foreign: a prefix
+      holding one is refused, and nothing is ever deleted that they do not list.
+    * Resume: an object already there with the local file's size and sha256 (kept in the
+      object's metadata, ``x-amz-meta-sha256``) is not uploaded again; a rerun after a kill
+      uploads what is missing or different, then the manifest. Incomplete multipart uploads
+      a kill left under the prefix are aborted.
+    * A prefix holding a finished build with another fingerprint is refused unless
+      ``--overwrite``, which deletes only what that build listed, manifest first (copied
+      aside to ``.manifest.json.deleting``, deleted last: an interrupted deletion never
+      leaves a prefix that looks finished, and the next run finishes it). The old build
+      stays intact until the new one is built and about to be published.
+    """
+
     objects: dict[str, int]  # name → size
     manifest: dict[str, Any] | None  # a finished build of this tool
     deleting: dict[str, Any] | None  # the manifest of a build --overwrite was deleting
@@ -712,13 +704,15 @@ def build_to_url(
     storage_options: dict[str, Any] | None = None,
     **fields: Any,
 ) -> PublishResult:
-    """Build a recipe into the object store prefix ``url`` (see the module docstring).
+    """Build a recipe into the object store prefix ``url``.
 
     Order: check the recipe and sources; take the destination's lock; refuse a prefix
     that holds something else (before hours of building); build into the staging folder
     (resuming there after a kill); publish; release the lock; remove the staging folder
     unless ``keep_staging`` or ``keep_work`` (which keeps ``.work`` there). ``fields``
-    replace the options' fields by name, as in :func:`run_build`."""
+    replace the options' fields by name, as in :func:`run_build`. The destination's rules:
+    :class:`RemoteContents` and :class:`RemoteLock`.
+    """
     opts = BuildOptions.of(options, **fields)
     overwrite, keep_work = opts.overwrite, opts.keep_work
     dest = parse_destination(url)

@@ -1,18 +1,8 @@
 """The output folder's rules, in one place: what a build may find in OUT, what
 ``--overwrite`` deletes, the lock that keeps two builds out of one folder, and how a
-failure to write OUT becomes one readable error instead of a traceback.
-
-Whose an entry is, is decided by the folder's own records, never by a name pattern
-alone: the manifest lists the shards of a finished build, ``.work/plan/plan.json`` the
-shards of an unfinished one, and ``.work/config.json`` says that ``.work`` is ours. A
-user's ``train-000099.tar`` that neither lists is foreign: it is never deleted or
-replaced, and a build refuses to write into a folder holding one (an output folder
-holds only the build).
-
-Besides the layout of :mod:`tio_data.pipeline.workdir`, OUT may briefly hold
-``.work.trash-{pid}`` (``.work`` renamed aside to be deleted after success) and
-``.manifest.json.deleting`` (the manifest of a build ``--overwrite`` is deleting); a
-build killed there leaves them, and the next run finishes the job.
+failure to write OUT becomes one readable error instead of a traceback. Whose an entry
+is, is decided by the folder's own records (manifest, plan, ``.work/config.json``),
+never by a name pattern: a file neither lists is foreign, never deleted or replaced.
 """
 
 from __future__ import annotations

@@ -1,25 +1,9 @@
-"""Stage 3 of 5 (scan, images, plan, write, finalize), plan: TiO's mixing rule (spec §5) over
-the scanned records.
-
-Per output split and ``(source, task, p)`` entry: ``n = int(p * count)`` with ``count``
-the source's records in that split (for the training split: after excluding every
-evaluation image, see below); the split's total rounded down to a multiple of
-``round_total_to`` by taking from the last entries; then ``n`` records drawn. ``p > 1``
-repeats: ``p = 2.5`` takes every record twice and half of them a third time, each
-repetition a draw of its own (its own style and turn, its own key).
-
-Evaluation images (what the training split must not contain) are every image referenced
-by a record of an evaluation split of any source, accepted or rejected, plus the user's
-list: by global id, and by the sha256 of the image bytes, so the same photo under another
-name is excluded too.
-
-Every random choice is a hash of ``(seed, purpose, split, source, task, record uid)``
-rather than a draw from one stream, so a record's fate does not change when other
-records are added, removed or reordered, and the plan does not depend on how many
-workers scanned the files. The plan is a table with one row per sample (a ``draw:
-expand`` group is enumerated into its styles and turns here), in shuffled order, cut
-into shards of at most ``shard.max_samples``: each write task is then a pure function
-of (plan, task index).
+"""Stage 3 of 5 (scan, images, plan, write, finalize), plan: TiO's mixing rule (spec §5)
+over the scanned records, with every evaluation image kept out of the training split.
+Every random choice is a hash of ``(seed, purpose, split, source, task, record uid)``, so
+a record's fate does not change when other records are added, removed or reordered. The
+plan is a table with one row per sample, cut into shards, so that each write task is a
+pure function of (plan, task index).
 """
 
 from __future__ import annotations
@@ -263,7 +247,15 @@ def _image_rejects(
 
 def make_plan(ctx: BuildContext, analysis: Analysis | None = None) -> PlanSummary:
     """Compute and persist the plan; returns its summary (also written to plan.json).
-    ``analysis``: the one the image stage listed its work from (computed here if None)."""
+    ``analysis``: the one the image stage listed its work from (computed here if None).
+
+    Per output split and ``(source, task, p)`` entry: ``n = int(p * count)`` with ``count``
+    the source's records in that split (for the training split: after excluding every
+    evaluation image: README, "Leakage"); the split's total rounded down to a multiple of
+    ``round_total_to`` by taking from the last entries; then ``n`` records drawn. ``p > 1``
+    repeats: ``p = 2.5`` takes every record twice and half of them a third time, each
+    repetition a draw of its own (its own style and turn, its own key).
+    """
     wd = ctx.workdir
     if wd.plan_summary.exists():
         return read_stage(wd.plan_summary, PlanSummary)

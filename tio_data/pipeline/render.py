@@ -1,11 +1,7 @@
-"""From a record and a planned draw to a sample: the one place the pipeline calls the
-task renderers, used by the scan (can every task the recipe gives this record render it?
-which draws does ``draw: expand`` enumerate?) and by the write stage.
-
-Draws: a planned row that carries its draw (``draw: expand``: the plan enumerated them)
-renders exactly that; otherwise the task draws from a generator seeded by
-``(seed, split, source, task, record uid[, repetition])``, so a record's draw does not
-depend on any other record, and each repetition of a record (``p > 1``) gets its own.
+"""From a record and a planned draw to a sample: the one place the pipeline calls the task
+renderers, used by the scan (can every task of the record's split render it? which draws
+does ``draw: expand`` enumerate?) and by the write stage. A draw is seeded per record and
+repetition, so it does not depend on any other record.
 """
 
 from __future__ import annotations

@@ -1,14 +1,7 @@
-"""Stage 1 of 5 (scan, images, plan, write, finalize), scan: one task per input file. Stream
-the file through its adapter and write the normalized records (Arrow IPC, memory-mappable
-for random access by the write stage), the rejects and the counters.
-
-Besides the adapter's own checks, the scan rejects what the plan could not count on:
-a record one of the recipe's tasks for its split cannot render (``dialog_too_short``),
-and records of a gzip member that failed its integrity check after its lines were read
-(``file_unreadable``). It also keeps, per evaluation split, the image ids and hashes of
-the records it rejected, because a rejected evaluation record's image is still an
-evaluation image. A file where most records are ``record_invalid`` stops the build: that
-is an adapter bug or a schema drift, not bad data.
+"""Stage 1 of 5 (scan, images, plan, write, finalize), scan: one task per input file (or
+part of one). Stream the file through its adapter and write the normalized records
+(Arrow IPC, memory-mappable for random access by the later stages), the rejects and the
+counters.
 """
 
 from __future__ import annotations
@@ -258,7 +251,14 @@ def _apply_retractions(
 def run_scan_task(ctx: BuildContext, index: int) -> int:
     """Scan one input file; returns the number of records read (for progress): stream it
     through its adapter into the index and record tables and the rejects, apply the
-    adapter's retractions, check drift and unknown evaluation images, then publish."""
+    adapter's retractions, check drift and unknown evaluation images, then publish.
+
+    Besides the adapter's checks it rejects what the plan could not count on (a record a
+    task of its split cannot render, ``dialog_too_short``; the records of a gzip member that
+    failed its check, ``file_unreadable``) and keeps the ids and hashes of rejected
+    evaluation records, whose images are still evaluation images. A file where most records
+    are ``record_invalid`` stops the build: an adapter bug or a schema drift, not bad data.
+    """
     task = ctx.scan_tasks[index]
     base = ctx.workdir.scan_base(task.source, task.index)
     records_path, rejects_path, stats_path = scan_paths(base)

@@ -1,14 +1,7 @@
-"""The contracts between the stages, in one place: what each task writes and the next
-stage reads, as pydantic models (the JSON files) and Arrow schemas (the tables), next to
-each other.
-
-* scan, per input file: ``{i}.index.arrow`` (:data:`SCAN_INDEX_SCHEMA`) and
-  ``{i}.arrow`` (:data:`SCAN_RECORDS_SCHEMA`), one row per record in both, and
-  ``{i}.stats.json`` (:class:`ScanStats`);
-* plan: ``{split}.parquet`` (:data:`PLAN_SCHEMA`, one row per sample) and ``plan.json``
-  (:class:`PlanSummary`);
-* write, per shard: the files of :mod:`tio_data.outputs.shard_files` (they are the
-  build's output, read by the tools).
+"""The contracts between the stages, in one place: what each task writes and the next stage
+reads, as pydantic models (the JSON files) and Arrow schemas (the tables), side by side:
+scan (``{i}.index.arrow``, ``{i}.arrow``, ``{i}.stats.json``), plan (``{split}.parquet``,
+``plan.json``) and write (the files of :mod:`tio_data.outputs.shard_files`).
 """
 
 from __future__ import annotations

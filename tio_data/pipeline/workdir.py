@@ -1,29 +1,6 @@
-"""The build's on-disk layout and the small file helpers every stage shares.
-
-::
-
-    OUT/
-      manifest.json               written last: its presence means the build finished
-      rejects.jsonl
-      evaluation_images.json      the evaluation image ids and sha256s kept out of train
-      .tio-data.lock              held (flock) while a build runs in this folder
-      {split}-{index:06d}.tar     WebDataset shards
-      {split}-{index:06d}.parquet one metadata row per sample (img2dataset style)
-      {split}-{index:06d}.stats.json
-      .work.trash-{pid}/          .work renamed after success, then removed (a rerun finishes it)
-      .manifest.json.deleting     an --overwrite in progress: the old manifest, deleted last
-      .work/                      resumable state; removed after success unless --keep-work
-        config.json               what this work dir is for (recipe hash, tool version)
-        scan/{source}/{i:04d}.index.arrow + .arrow + .rejects.jsonl + .stats.json + .done
-        images/                   embedded source images, content-addressed
-        prepared/wanted.arrow     the image stage's work: one row per distinct image
-        prepared/{i:05d}.pack + .arrow + .done   the JPEGs of a slice, and their index
-        prepared/index.arrow      every slice's index, merged (sha256 order)
-        plan/{split}.parquet, plan.json
-        write/{split}-{index:06d}.rejects.jsonl + .done
-
-Every task writes its outputs under temporary names and renames them into place, then
-writes its ``.done`` marker last, so a killed build never leaves a file that looks
+"""The build's on-disk layout (:class:`WorkDir`) and the small file helpers every stage
+shares. Every task writes its outputs under temporary names and renames them into place,
+then writes its ``.done`` marker last, so a killed build never leaves a file that looks
 complete, and a rerun skips exactly the tasks that finished.
 """
 
@@ -46,6 +23,31 @@ from tio_data.outputs.names import (
 
 @dataclass(frozen=True)
 class WorkDir:
+    """The paths of a build folder and of its resumable state, named here once:
+
+    ::
+
+        OUT/
+          manifest.json               written last: its presence means the build finished
+          rejects.jsonl
+          evaluation_images.json      the evaluation image ids and sha256s kept out of train
+          .tio-data.lock              held (flock) while a build runs in this folder
+          {split}-{index:06d}.tar     WebDataset shards
+          {split}-{index:06d}.parquet one metadata row per sample (img2dataset style)
+          {split}-{index:06d}.stats.json
+          .work.trash-{pid}/          .work renamed after success, then removed (rerun: finished)
+          .manifest.json.deleting     an --overwrite in progress: the old manifest, deleted last
+          .work/                      resumable state; removed after success unless --keep-work
+            config.json               what this work dir is for (recipe hash, tool version)
+            scan/{source}/{i:04d}.index.arrow + .arrow + .rejects.jsonl + .stats.json + .done
+            images/                   embedded source images, content-addressed
+            prepared/wanted.arrow     the image stage's work: one row per distinct image
+            prepared/{i:05d}.pack + .arrow + .done   the JPEGs of a slice, and their index
+            prepared/index.arrow      every slice's index, merged (sha256 order)
+            plan/{split}.parquet, plan.json
+            write/{split}-{index:06d}.rejects.jsonl + .done
+    """
+
     out: Path
 
     @property

@@ -1,16 +1,7 @@
 """Stage 4 of 5 (scan, images, plan, write, finalize), write: one task per shard, a pure
-function of (plan, shard index).
-
-For each planned sample: render the text (:mod:`tio_data.pipeline.render`) and take the
-record's image as the image stage stored it (bytes copied from its pack file: no source
-file is opened and nothing is decoded here). A sample that still fails here becomes a
-write-stage reject and the shard is written with the rest; the manifest reports the
-split's shortfall against its plan.
-
-Storage (``shard.storage``): ``per_sample`` writes each sample as ``{key}.jpg`` +
-``{key}.json``; ``grouped`` writes each run of samples that show the same image (the plan
-keeps them adjacent: ``order: image``) as one item, ``{gkey}.jpg`` once and ``{gkey}.json``
-holding the samples (:class:`tio_data.core.schema.ImageGroup`).
+function of (plan, shard index). It renders each planned sample and copies its image from
+the image stage's pack (no source file opened, nothing decoded); a sample that still
+fails becomes a write-stage reject and the shard is written with the rest.
 """
 
 from __future__ import annotations

@@ -1,13 +1,8 @@
-"""Executors only orchestrate: they call a per-task function ``fn(ctx, index)`` for
-every index, in this process, in a pool of processes, or on a Ray cluster. Tasks write
-their own outputs (and a ``.done`` marker last) and the driver reads them back in index
-order, so the result never depends on the executor, the number of workers or the order
-tasks finish in.
-
-The local pool is :mod:`.local`; Ray, an optional extra, is :mod:`.ray`, the only module
-that imports it, imported here only when a Ray executor is asked for, so the pipeline and
-a local build never import ray. Both take their task signature and :class:`ExecutorSpec`
-from :mod:`.spec`.
+"""Executors only orchestrate: they call a per-task function ``fn(ctx, index)`` for every
+index, in this process, in a pool of processes (:mod:`.local`) or on a Ray cluster
+(:mod:`.ray`, imported only when asked for). Tasks write their own outputs and the driver
+reads them back in index order, so the result never depends on the executor, the number
+of workers or the order tasks finish in.
 """
 
 from __future__ import annotations

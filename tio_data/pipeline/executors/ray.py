@@ -1,23 +1,6 @@
-"""Build tasks on a Ray cluster (``tio-data build --executor ray``).
-
-The only module that imports ray, and only inside its functions: tio-data works without
-Ray installed, and :mod:`tio_data.pipeline.executors` imports this module only when a
-Ray executor is asked for.
-
-It runs the same per-task functions as the local executor, ``fn(ctx, index) -> int``:
-the context is put in the object store once, one Ray task per index, at most
-``workers`` in flight. A task lost with its worker process or node is resubmitted (up to
-:data:`MAX_RETRIES` times), which is safe because tasks are idempotent: a finished task
-left its ``.done`` marker, and temporary names are unique per host and process
-(:mod:`tio_data.io.files`), so a retry can never write into the temporary of the attempt it
-replaces, even if that one is still running on a node the cluster gave up on. An
-exception a task raises is not retried (it would raise again) and reaches the driver as
-the task raised it (type, message, errno, filename; the remote traceback chained), so a
-:class:`~tio_data.errors.TioDataError` or an unwritable OUT is one ``error:`` line.
-
-Every node must see the sources and OUT at the same paths (a shared filesystem) and run
-the driver's tio-data and codec versions: a task checks them (:func:`output_environment`)
-before it runs.
+"""Build tasks on a Ray cluster (``tio-data build --executor ray``): the same per-task
+functions as the local executor, one Ray task per index. The only module that imports
+ray, and only inside its functions, so tio-data works without Ray installed.
 """
 
 from __future__ import annotations
@@ -160,7 +143,23 @@ def run_on_ray(
 ) -> None:
     """Run ``fn(ctx, i)`` for every ``i`` as Ray tasks, calling ``advance`` with each
     result as it arrives; at most ``spec.workers`` tasks in flight. On the first failure
-    the tasks in flight are cancelled and waited for, then the task's error is raised."""
+    the tasks in flight are cancelled and waited for, then the task's error is raised.
+
+    It runs the same per-task functions as the local executor, ``fn(ctx, index) -> int``:
+    the context is put in the object store once, one Ray task per index, at most
+    ``workers`` in flight. A task lost with its worker process or node is resubmitted (up to
+    :data:`MAX_RETRIES` times), which is safe because tasks are idempotent: a finished task
+    left its ``.done`` marker, and temporary names are unique per host and process
+    (:mod:`tio_data.io.files`), so a retry can never write into the temporary of the attempt it
+    replaces, even if that one is still running on a node the cluster gave up on. An
+    exception a task raises is not retried (it would raise again) and reaches the driver as
+    the task raised it (type, message, errno, filename; the remote traceback chained), so a
+    :class:`~tio_data.errors.TioDataError` or an unwritable OUT is one ``error:`` line.
+
+    Every node must see the sources and OUT at the same paths (a shared filesystem) and run
+    the driver's tio-data and codec versions: a task checks them (:func:`output_environment`)
+    before it runs.
+    """
     if n_tasks == 0:
         return
     ray = _import_ray()
