@@ -1,31 +1,9 @@
-"""Reading a finished build folder (or an export's) that may have been edited by hand.
-
-The tools that run on a finished build (``validate``, ``export``, ``inspect``,
-``summary``, ``fiftyone``, the loaders) read names and sizes from ``manifest.json`` and
-bytes from the shards. A folder is not trusted just because it holds a manifest: it may
-be damaged, or edited by someone who means harm. One place holds the rules they share:
-
-* ``manifest.json`` is a regular file in the folder (not a symlink, FIFO or directory),
-  at most :data:`MAX_MANIFEST_BYTES`, valid JSON without a lone surrogate, and valid
-  against its schema (:class:`~tio_data.outputs.manifest.Manifest`, or
-  :class:`~tio_data.outputs.export_manifest.ExportManifest` for an export).
-* Every file name it lists (shards, ``files``) is a plain name in the folder
-  (:data:`FILE_NAME_RE`: no ``/``, no ``..``, not absolute, no leading dot), each shard a
-  ``.tar`` listed once: a name can never point a read, or an export's write, outside the
-  folder.
-* A file of the folder is opened only if it is a regular file, not through a symlink
-  (:func:`open_build_file`): a symlink to ``/etc/shadow`` or a FIFO named like a shard is
-  refused, never read, never waited on.
-* A tar member is read only if it is a regular file named ``{key}.jpg`` or
-  ``{key}.json`` of at most :data:`MAX_MEMBER_BYTES` (:func:`member_problem`): a symlink,
-  hardlink, ``../`` or absolute name, or a sparse member claiming gigabytes, is refused
-  before its data is read.
-* A stored image's header is checked against the size its JSON gives and against
-  :data:`MAX_IMAGE_PIXELS` before it is decoded (:func:`image_header_problem`): a JPEG
-  claiming 50000 x 50000 pixels in a few KB is never decoded.
-
-Errors are :class:`BuildFolderError` (a :class:`~tio_data.errors.TioDataError`: one
-``error:`` line, exit code 2), naming the file and the entry.
+"""Reading a finished build folder (or an export's) that may have been edited by hand. The
+tools on a finished build read names and sizes from ``manifest.json`` and bytes from the
+shards, and a folder is not trusted just because it holds a manifest: it may be damaged,
+or edited by someone who means harm. One place holds the rules they share
+(:func:`load_build_manifest`); a breach is one :class:`BuildFolderError` line naming the
+file and the entry.
 """
 
 from __future__ import annotations
@@ -162,8 +140,28 @@ def read_build_text(out: Path, name: str, *, max_bytes: int) -> str:
 
 
 def load_build_manifest(out: Path | str, *, export: bool | None = None) -> dict[str, Any]:
-    """The folder's manifest, checked (module docstring); ``export``: True requires an
-    export's manifest, False a build's, None takes either."""
+    """The folder's manifest, checked; ``export``: True requires an export's manifest,
+    False a build's, None takes either. The rules every tool on a build folder shares:
+
+    * ``manifest.json`` is a regular file in the folder (not a symlink, FIFO or directory),
+      at most :data:`MAX_MANIFEST_BYTES`, valid JSON without a lone surrogate, and valid
+      against its schema (:class:`~tio_data.outputs.manifest.Manifest`, or
+      :class:`~tio_data.outputs.export_manifest.ExportManifest` for an export).
+    * Every file name it lists (shards, ``files``) is a plain name in the folder
+      (:data:`FILE_NAME_RE`: no ``/``, no ``..``, not absolute, no leading dot), each shard a
+      ``.tar`` listed once: a name can never point a read, or an export's write, outside the
+      folder.
+    * A file of the folder is opened only if it is a regular file, not through a symlink
+      (:func:`open_build_file`): a symlink to ``/etc/shadow`` or a FIFO named like a shard is
+      refused, never read, never waited on.
+    * A tar member is read only if it is a regular file named ``{key}.jpg`` or
+      ``{key}.json`` of at most :data:`MAX_MEMBER_BYTES` (:func:`member_problem`): a symlink,
+      hardlink, ``../`` or absolute name, or a sparse member claiming gigabytes, is refused
+      before its data is read.
+    * A stored image's header is checked against the size its JSON gives and against
+      :data:`MAX_IMAGE_PIXELS` before it is decoded (:func:`image_header_problem`): a JPEG
+      claiming 50000 x 50000 pixels in a few KB is never decoded.
+    """
     out = Path(out)
     if not out.is_dir():
         raise BuildFolderError(f"build folder not found: {out}")

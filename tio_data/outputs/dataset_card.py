@@ -1,29 +1,7 @@
-"""The files that make a build folder a dataset the hub tooling reads as it is.
-
-``write_hub_files(out, manifest)`` writes, beside the shards (finalize calls it right
-before the manifest):
-
-* ``README.md``: a dataset card. Its YAML header has ``configs`` whose ``data_files`` map
-  each split to its ``*.tar`` shards, so ``datasets.load_dataset(OUT)`` takes the
-  webdataset builder and the tars (without it, the folder's parquet files win and the
-  rows have no image), and ``dataset_info.features`` declaring the type of every JSON
-  field, so that nothing is inferred from a shard's first samples (inference types a
-  field ``null`` when it is null there, e.g. ``provenance.line`` of InViG's parquet rows,
-  and fails on the first later value). The body: the recipe, the sources with their
-  licences and citations, the counts beside TiO's paper, how to load it.
-* ``{split}.shards.txt``: the split's shard file names, one a line.
-* ``{split}.wids.json``: the split's ``wids`` index (webdataset's random-access reader:
-  ``wids.ShardListDataset``), urls relative to the folder, so it can move.
-
-The features are written from the pydantic models (:class:`~tio_data.core.schema.Sample`, or
-:class:`~tio_data.core.schema.ImageGroup` for ``storage: grouped``) without importing
-``datasets`` (an optional extra the build does not need); they are the YAML form of
-:func:`tio_data.outputs.hf_features.sample_features` (a test holds the two equal).
-
-With ``storage: grouped`` a tar item is an image group, not a sample: ``load_dataset``
-gives one row per group (``json.samples`` the list of its samples) and the wids index
-counts groups (``nsamples`` is wids' name for tar items). ``tio_data.loaders`` and
-``tio_data.outputs.shard_reader`` give per-sample items for both modes.
+"""The files that make a build folder a dataset the hub tooling reads as it is: a dataset
+card whose YAML header maps each split to its tars and declares every feature (so
+``datasets.load_dataset(OUT)`` infers nothing), and each split's shard list and ``wids``
+index (:func:`write_hub_files`).
 """
 
 from __future__ import annotations
@@ -436,7 +414,30 @@ def write_hub_files(
     """Write the card, the shard lists and the wids indexes into ``out`` (each atomically);
     return the names written, for ``manifest["files"]``. The same manifest gives the same
     bytes. For an export, ``manifest`` is the source build's, ``export`` the export's
-    manifest (as far as written: its shards, box format and counts)."""
+    manifest (as far as written: its shards, box format and counts).
+
+    * ``README.md``: a dataset card. Its YAML header has ``configs`` whose ``data_files`` map
+      each split to its ``*.tar`` shards, so ``datasets.load_dataset(OUT)`` takes the
+      webdataset builder and the tars (without it, the folder's parquet files win and the
+      rows have no image), and ``dataset_info.features`` declaring the type of every JSON
+      field, so that nothing is inferred from a shard's first samples (inference types a
+      field ``null`` when it is null there, e.g. ``provenance.line`` of InViG's parquet rows,
+      and fails on the first later value). The body: the recipe, the sources with their
+      licences and citations, the counts beside TiO's paper, how to load it.
+    * ``{split}.shards.txt``: the split's shard file names, one a line.
+    * ``{split}.wids.json``: the split's ``wids`` index (webdataset's random-access reader:
+      ``wids.ShardListDataset``), urls relative to the folder, so it can move.
+
+    The features are written from the pydantic models (:class:`~tio_data.core.schema.Sample`, or
+    :class:`~tio_data.core.schema.ImageGroup` for ``storage: grouped``) without importing
+    ``datasets`` (an optional extra the build does not need); they are the YAML form of
+    :func:`tio_data.outputs.hf_features.sample_features` (a test holds the two equal).
+
+    With ``storage: grouped`` a tar item is an image group, not a sample: ``load_dataset``
+    gives one row per group (``json.samples`` the list of its samples) and the wids index
+    counts groups (``nsamples`` is wids' name for tar items). ``tio_data.loaders`` and
+    ``tio_data.outputs.shard_reader`` give per-sample items for both modes.
+    """
     out = Path(out)
     shards = manifest if export is None else {**manifest, "shards": export["shards"]}
     name = (

@@ -1,11 +1,7 @@
 """What ``tio-data plan`` reports (``--json``), typed so that its schema is published
-(``schemas/plan.schema.json``) and scripts can rely on it.
-
-The counts are those of the build the same arguments would make: the plan runs the
-build's own scan (every image is read, hashed and fully decoded, so image rejects are
-counted) and its own mixing. The one thing it cannot know is a write-time failure (an
-image that changes or breaks between the scan and the write), which a build reports as a
-split's ``shortfall``.
+(``schemas/plan.schema.json``) and scripts can rely on it. Its counts are those of the
+build the same arguments would make, but for write-time failures (an image that changes
+between the scan and the write), which a build reports as a split's ``shortfall``.
 """
 
 from __future__ import annotations

@@ -1,12 +1,7 @@
 """The Hugging Face ``datasets`` features of a shard sample, derived from the pydantic
-:class:`~tio_data.core.schema.Sample` (one place: the model), so that nothing is inferred.
-
-``datasets``' webdataset builder otherwise infers the JSON types from a shard's first
-samples: a field that is null there (``provenance.line`` of a parquet record, ``target``
-of a task without a box) is typed ``null`` and the first later value fails to cast. With
-the declared features every field has its type whatever the order of the samples::
-
-    datasets.load_dataset("webdataset", data_files={...}, features=sample_features())
+:class:`~tio_data.core.schema.Sample` (one place: the model), so that nothing is inferred:
+``datasets`` would type a field that is null in a shard's first samples ``null``, and the
+first later value would fail to cast.
 """
 
 from __future__ import annotations

@@ -1,10 +1,7 @@
-"""The evaluation images of a build and the check that none reached the training split.
-
-The set is computed by the plan (every image of every evaluation record, accepted or
-rejected, plus the user's list; by global id and by sha256 of the bytes) and written to
-``OUT/evaluation_images.json``. After the shards are written, :func:`find_leaks` scans the
-training shards' metadata for any of those ids or hashes; the build fails if it finds one,
-and ``tio-data validate`` runs the same check (and a per-sample one on the shards' JSON).
+"""The evaluation images of a build and the check that none reached the training split:
+the plan computes the set (by global id and by sha256 of the bytes) into
+``OUT/evaluation_images.json``; :func:`find_leaks` scans the training shards' metadata
+for any of them, and the build fails if it finds one (``tio-data validate`` runs it too).
 """
 
 from __future__ import annotations

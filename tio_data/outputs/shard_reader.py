@@ -1,31 +1,7 @@
-"""Reading a build's shards as per-sample items, whatever their storage mode.
-
-A ``storage: per_sample`` shard holds ``{key}.jpg`` + ``{key}.json`` per sample. A
-``storage: grouped`` shard stores each image once per shard: ``{gkey}.jpg`` and
-``{gkey}.json``, the canonical JSON of an :class:`tio_data.core.schema.ImageGroup` whose
-``samples`` are exactly the samples a per-sample shard would hold (their ``image`` is the
-group's). The group key is :func:`group_key`.
-
-* :func:`expand_groups` is a webdataset pipeline stage that turns each group back into
-  the per-sample items a per-sample shard would give (byte-identical JSON, the same
-  image bytes) and passes per-sample items through: one pipeline reads both modes.
-* :func:`sample_pipeline` is that pipeline for the shards of a split.
-* ``ShardSamples`` (needs torch, the ``torch`` extra) is a torch ``IterableDataset``
-  that splits the shards over DataLoader workers and distributed ranks, and by item
-  when there are fewer shards than workers x ranks, so each sample comes exactly once.
-
-Shuffling. Grouped shards (and per-sample shards built with ``shard.order: image``)
-hold an image's samples next to each other, about 7 per image on TiO's mixture. A
-trainer should shuffle the shard order every epoch (an image's samples are in one shard,
-so this changes which images meet) and shuffle samples through a buffer of at least
-``10 x k x b`` samples, k the samples per image (the split's largest, or a high
-percentile) and b the batch size: a sample then shares its batch with another sample of
-its image with probability about ``(k - 1) x b / (2 x buffer)``, 4% (measured with
-:func:`buffer_shuffle`, k = 7, b = 32: 4.1% at 10 x k x b, 1.4% at 30 x k x b, 32% at
-k x b, 99% unshuffled). Expanded samples of one group share one ``bytes`` object, so
-the buffer holds about ``buffer / k`` images (b = 256, k = 7: 17,920 samples, about
-2,560 COCO-size images, 380 MB per worker). Per-sample shards in the default ``order:
-sample`` are already spread over the split: a small buffer is enough there.
+"""Reading a build's shards as per-sample items, whatever their storage mode: a grouped
+shard's items (one image and the samples that show it, :func:`group_key`) are expanded
+back into exactly the items a per-sample shard would hold (:func:`expand_groups`), so one
+pipeline reads both. README, "Grouped storage", says how to shuffle them.
 """
 
 from __future__ import annotations
