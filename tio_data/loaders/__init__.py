@@ -1,30 +1,8 @@
-"""Loaders for trainers: a build's samples decoded, with their target box in the frame
-of the image they come with.
-
-Every loader yields the same item, for either storage mode (grouped shards are expanded
-by :mod:`tio_data.outputs.shard_reader`)::
-
-    {"__key__": sample key, "__url__": its shard,
-     "image": PIL RGB image (resized when asked),
-     "json": the Sample as a dict (schemas/sample.schema.json),
-     "box": the target box, pixel xyxy floats in ``image``'s frame, or None (no target)}
-
-* :func:`wds_pipeline`: a webdataset pipeline over a split's shards.
-* :func:`torch_dataset`: a torch ``IterableDataset``
-  (:class:`tio_data.outputs.shard_reader.ShardSamples`) that splits the shards over
-  DataLoader workers and ranks, and splits by item when there are fewer shards than
-  workers x ranks, so every sample comes exactly once and no worker fails for want of a
-  shard. :func:`collate_samples` batches its items.
-* :func:`wids_dataset`: random access by index through the split's wids index
-  (``{split}.wids.json``); an index is a tar item: a sample, or with ``storage: grouped``
-  an image group (then ``json`` is the ImageGroup and ``boxes`` its samples' boxes).
-
-``resize`` resizes to TiO's input, :data:`TIO_INPUT_SIZE`: TiO's image processor warps
-every image to 512 x 512 with Pillow's bicubic filter (``T.Resize((512, 512),
-BICUBIC)`` in ``ofa_invig/common.py``; its ``preprocessor_config.json`` says
-``shortest_edge: 512``, which ConvNeXt's processor also warps to a square at 384 and
-above). The box is scaled with :func:`tio_data.core.boxes.scale_box` (x by w'/w, y by h'/h);
-the location tokens in the texts are normalized and do not change.
+"""Loaders for trainers: a build's samples decoded, with their target box in the frame of
+the image they come with, for either storage mode (:func:`decode_sample` says the item):
+a webdataset pipeline (:func:`wds_pipeline`), a torch ``IterableDataset`` that gives every
+sample exactly once over workers and ranks (:func:`torch_dataset`, batched by
+:func:`collate_samples`), and random access by index (:func:`wids_dataset`).
 """
 
 from __future__ import annotations
@@ -122,8 +100,23 @@ def _json(item: dict[str, Any]) -> dict[str, Any]:
 
 def decode_sample(item: dict[str, Any], *, resize: Size = None) -> dict[str, Any]:
     """A raw per-sample item (``jpg`` and ``json`` bytes, as a per-sample shard or
-    :func:`tio_data.outputs.shard_reader.expand_groups` gives it) as a loader item (module
-    docstring)."""
+    :func:`tio_data.outputs.shard_reader.expand_groups` gives it) as a loader item.
+
+    Every loader yields the same item, for either storage mode (grouped shards are expanded
+    by :mod:`tio_data.outputs.shard_reader`)::
+
+        {"__key__": sample key, "__url__": its shard,
+         "image": PIL RGB image (resized when asked),
+         "json": the Sample as a dict (schemas/sample.schema.json),
+         "box": the target box, pixel xyxy floats in ``image``'s frame, or None (no target)}
+
+    ``resize`` resizes to TiO's input, :data:`TIO_INPUT_SIZE`: TiO's image processor warps
+    every image to 512 x 512 with Pillow's bicubic filter (``T.Resize((512, 512),
+    BICUBIC)`` in ``ofa_invig/common.py``; its ``preprocessor_config.json`` says
+    ``shortest_edge: 512``, which ConvNeXt's processor also warps to a square at 384 and
+    above). The box is scaled with :func:`tio_data.core.boxes.scale_box` (x by w'/w, y by h'/h);
+    the location tokens in the texts are normalized and do not change.
+    """
     sample = _json(item)
     if "samples" in sample:
         raise LoaderError(
