@@ -1,47 +1,8 @@
 """``tio-data export``: a finished build with its boxes written in another model's box
 language (``tio_data.core.boxes.BOX_FORMATS``: qwen-vl, qwen2.5-vl, florence2, kosmos2,
-paligemma, shikra, ferret, or tio itself), as a new build folder.
-
-What changes, in every sample of every shard (per_sample and grouped storage alike):
-
-* each location-token span of ``src_text`` and ``tgt_text`` (four TiO tokens
-  ``<bin_a> <bin_b> <bin_c> <bin_d>``: a ``#region:`` line, a ``region:`` answer, each
-  ``- region:`` line of a detection answer) is replaced by the same box in the chosen
-  language; the text around the spans is kept byte for byte (``region: `` and ``- `` stay);
-* ``target.tokens`` becomes the target box in that language (``target.box``, pixel xyxy
-  of the stored image, is unchanged), so the JSON says in one field what its text says;
-* a ``box_format`` field names the language (so a sample read on its own says how to
-  read its boxes).
-
-Everything else is copied: the same keys and order, the same image bytes (never decoded),
-the parquet beside each shard with its ``src_text``/``tgt_text``/``target_tokens``
-columns rewritten and a ``box_format`` column added, ``stats.json`` with the new shard
-size and hash, ``rejects.jsonl`` and ``evaluation_images.json`` byte for byte, and a
-manifest of its own (:class:`ExportManifest`) naming the source build by the sha256 of
-its manifest, the format with its rule and source, and how each box was obtained. Like a
-build, an export has a dataset card (``README.md``, its features those of
-:class:`~tio_data.core.schema.ExportedSample`, so ``datasets.load_dataset(DEST)`` reads it with
-nothing inferred), ``{split}.shards.txt`` and ``{split}.wids.json``
-(:mod:`tio_data.outputs.dataset_card`); ``tio-data validate`` checks it
-(:mod:`tio_data.tools.validate`).
-
-Precision (pixel xyxy of the stored image). A span whose tokens are the sample's target
-(``target.tokens``: the region of a grounding answer, the ``#region:`` of an answer or
-caption task) is re-encoded from the exact ``target.box``: the exported box is as good as
-the language allows (:meth:`tio_data.core.boxes.BoxFormat.error_bound`). Any other span (the
-boxes of a detection answer: the sample keeps no pixel box for them) can only be decoded
-from TiO's tokens, at the bin's centre (``bin / 999`` of the side): within half a TiO bin
-(0.5/999 of the side, 0.05 %) of the annotated box, a whole bin (0.1 %) where TiO's clip
-to [0.001, 0.999] acted (a box touching the border); the language's own quantization then
-adds to that. The manifest counts both kinds (``boxes.from_target_box``,
-``boxes.from_tokens``).
-
-The output folder follows the build's rules (:mod:`tio_data.pipeline.outdir`): it is
-locked while written; a folder holding anything tio-data did not write is refused;
-another build or export is replaced only with ``overwrite``; the same export of the same
-build is left as it is. Everything is written under ``DEST/.work/export`` first and moved
-into place at the end, manifest last; a killed export is redone by the next run. The
-output is a pure function of the source build and the format: byte-identical on rerun.
+paligemma, shikra, ferret, or tio itself), as a new build folder: every location-token
+span rewritten, everything else copied byte for byte, under the build's folder rules
+and with a manifest of its own (:func:`export_build`).
 """
 
 from __future__ import annotations
@@ -181,7 +142,19 @@ def rewrite_text(
 def rewrite_sample(
     sample: dict[str, Any], fmt: BoxFormat, tally: _BoxTally, *, where: str
 ) -> dict[str, Any]:
-    """A sample's JSON with its boxes in ``fmt``'s language (module docstring)."""
+    """A sample's JSON with its boxes in ``fmt``'s language.
+
+    Precision (pixel xyxy of the stored image). A span whose tokens are the sample's target
+    (``target.tokens``: the region of a grounding answer, the ``#region:`` of an answer or
+    caption task) is re-encoded from the exact ``target.box``: the exported box is as good as
+    the language allows (:meth:`tio_data.core.boxes.BoxFormat.error_bound`). Any other span (the
+    boxes of a detection answer: the sample keeps no pixel box for them) can only be decoded
+    from TiO's tokens, at the bin's centre (``bin / 999`` of the side): within half a TiO bin
+    (0.5/999 of the side, 0.05 %) of the annotated box, a whole bin (0.1 %) where TiO's clip
+    to [0.001, 0.999] acted (a box touching the border); the language's own quantization then
+    adds to that. The manifest counts both kinds (``boxes.from_target_box``,
+    ``boxes.from_tokens``).
+    """
     image = sample["image"]
     width, height = image["width"], image["height"]
     target = sample.get("target")
@@ -415,7 +388,15 @@ def _marker(wd: WorkDir) -> dict[str, Any] | None:
 
 def _prepare_dest(wd: WorkDir, fingerprint: dict[str, str], *, overwrite: bool) -> bool:
     """Make DEST (locked) ready for the export; True when it already holds this export,
-    which is then left as it is. The rules are the build's (module docstring)."""
+    which is then left as it is.
+
+    The output folder follows the build's rules (:mod:`tio_data.pipeline.outdir`): it is
+    locked while written; a folder holding anything tio-data did not write is refused;
+    another build or export is replaced only with ``overwrite``; the same export of the same
+    build is left as it is. Everything is written under ``DEST/.work/export`` first and moved
+    into place at the end, manifest last; a killed export is redone by the next run. The
+    output is a pure function of the source build and the format: byte-identical on rerun.
+    """
     contents = survey(wd)
     marker = _marker(wd)
     listed = set(marker["files"]) if marker else set()
@@ -464,7 +445,31 @@ def export_build(
 ) -> dict[str, Any]:
     """Export the finished build ``out`` with its boxes in ``box_format`` (a name of
     ``tio_data.core.boxes.BOX_FORMATS``, or a :class:`BoxFormat`) into the new folder ``dest``;
-    returns the export's manifest (module docstring)."""
+    returns the export's manifest.
+
+    What changes, in every sample of every shard (per_sample and grouped storage alike):
+
+    * each location-token span of ``src_text`` and ``tgt_text`` (four TiO tokens
+      ``<bin_a> <bin_b> <bin_c> <bin_d>``: a ``#region:`` line, a ``region:`` answer, each
+      ``- region:`` line of a detection answer) is replaced by the same box in the chosen
+      language; the text around the spans is kept byte for byte (``region: `` and ``- `` stay);
+    * ``target.tokens`` becomes the target box in that language (``target.box``, pixel xyxy
+      of the stored image, is unchanged), so the JSON says in one field what its text says;
+    * a ``box_format`` field names the language (so a sample read on its own says how to
+      read its boxes).
+
+    Everything else is copied: the same keys and order, the same image bytes (never decoded),
+    the parquet beside each shard with its ``src_text``/``tgt_text``/``target_tokens``
+    columns rewritten and a ``box_format`` column added, ``stats.json`` with the new shard
+    size and hash, ``rejects.jsonl`` and ``evaluation_images.json`` byte for byte, and a
+    manifest of its own (:class:`ExportManifest`) naming the source build by the sha256 of
+    its manifest, the format with its rule and source, and how each box was obtained. Like a
+    build, an export has a dataset card (``README.md``, its features those of
+    :class:`~tio_data.core.schema.ExportedSample`, so ``datasets.load_dataset(DEST)`` reads it with
+    nothing inferred), ``{split}.shards.txt`` and ``{split}.wids.json``
+    (:mod:`tio_data.outputs.dataset_card`); ``tio-data validate`` checks it
+    (:mod:`tio_data.tools.validate`).
+    """
     fmt = get_box_format(box_format) if isinstance(box_format, str) else box_format
     out, dest = Path(out).resolve(), Path(dest).resolve()
     source, source_sha256 = read_source(out)

@@ -1,45 +1,7 @@
-"""Loading a finished build into a FiftyOne dataset (``tio-data fiftyone``), to look at it.
-
-One FiftyOne sample per distinct stored image (the sha256 of the JPEG in the shards),
-whatever the storage mode (``per_sample`` shards repeat an image per corpus sample,
-``grouped`` ones store it once per shard; both are read through
-:func:`tio_data.outputs.shard_reader.expand_groups`, so both give the same dataset). Its fields:
-
-* ``filepath``: the image, extracted once to the media folder, content-addressed:
-  ``{media}/{sha256[:2]}/{sha256}.jpg`` (default media folder: ``OUT.fiftyone-media``
-  beside the build). A file already there is reused when its bytes hash to its name.
-* ``metadata``: ``ImageMetadata`` (width, height in pixels of the stored JPEG, size).
-* ``tags``: the splits the image is in (``dataset.match_tags("train")``).
-* ``image_sha256``; ``splits``, ``sources``, ``tasks``, ``styles``, ``global_ids``:
-  sorted lists of the distinct values over the image's corpus samples (an image is in
-  one split and one source in practice, but nothing in a build forbids more).
-* ``targets``: ``Detections``, one per corpus sample with a target, in
-  ``corpus_samples`` order: ``label`` the task, ``bounding_box`` FiftyOne's relative
-  ``[x, y, w, h]`` in [0, 1] of the stored image, from the sample's pixel xyxy
-  ``target.box`` (not clamped: a box the build let overshoot the border by up to a
-  pixel stays so); attributes ``key`` (the corpus sample's), ``split``, ``style``,
-  ``tokens`` (TiO's location tokens).
-* ``corpus_samples``: a list of dicts, one per corpus sample of the image, sorted by
-  key: ``key``, ``split``, ``source``, ``task``, ``style``, ``style_index``, ``turn``,
-  ``repeat``, ``epoch``, ``weight``, ``record_id``, ``global_id``, ``src_text``,
-  ``tgt_text``, ``target_box`` (pixel xyxy in the stored image, or null),
-  ``target_tokens`` (or null), ``shard`` (the tar file holding it).
-
-The dataset is persistent, its ``info["tio_data"]`` names the build (folder, recipe,
-storage, fingerprint, media folder) and ``default_classes`` are the tasks with targets.
-Deterministic: samples in ``image_sha256`` order, lists sorted, the same fields and
-values for the same build whatever its storage mode (only the database's ids differ).
-
-Memory is bounded whatever the build's size: the shards are read once (each image
-extracted and hashed when first met), the corpus samples spilled to 256 files by the
-first two hex digits of their image's sha256 (a temporary folder in the media folder),
-then each spill file, in hex order, gives its images' FiftyOne samples, added in
-batches. What is held at once: a line per distinct image, one spill file's samples
-(1/256 of the build) and one batch.
-
-Replacing is atomic for a reader: the dataset is filled under a temporary name (not
-persistent, so FiftyOne drops it if the process dies), and only then is an existing
-dataset of that name deleted (``overwrite``) and the new one renamed into place.
+"""Loading a finished build into a FiftyOne dataset (``tio-data fiftyone``), to look at it:
+one FiftyOne sample per distinct stored image with every corpus sample that shows it,
+the same dataset whatever the storage mode, deterministic, in memory bounded whatever
+the build's size, and replaced atomically for a reader.
 """
 
 from __future__ import annotations
@@ -221,7 +183,15 @@ def read_build(
     """Read every shard once: each distinct stored image extracted to ``media_dir`` when
     first met (its bytes checked against its sha256), every corpus sample spilled to
     ``spill``. Each shard must be on disk and hold the samples of the split the manifest
-    says."""
+    says.
+
+    Memory is bounded whatever the build's size: the shards are read once (each image
+    extracted and hashed when first met), the corpus samples spilled to 256 files by the
+    first two hex digits of their image's sha256 (a temporary folder in the media folder),
+    then each spill file, in hex order, gives its images' FiftyOne samples, added in
+    batches. What is held at once: a line per distinct image, one spill file's samples
+    (1/256 of the build) and one batch.
+    """
     found = _Read({}, spill, 0, Counter(), 0, 0)
     bar = tqdm(total=manifest.samples, desc="read shards", unit="sample", disable=not progress)
     with bar, ExitStack() as files:
@@ -313,7 +283,33 @@ def _import_fiftyone() -> Any:
 
 
 def _fiftyone_sample(fo: Any, image: _Image, samples: list[dict[str, Any]]) -> Any:
-    """The FiftyOne sample of an image and its corpus samples (sorted by key)."""
+    """The FiftyOne sample of an image and its corpus samples (sorted by key). Its fields:
+
+    * ``filepath``: the image, extracted once to the media folder, content-addressed:
+      ``{media}/{sha256[:2]}/{sha256}.jpg`` (default media folder: ``OUT.fiftyone-media``
+      beside the build). A file already there is reused when its bytes hash to its name.
+    * ``metadata``: ``ImageMetadata`` (width, height in pixels of the stored JPEG, size).
+    * ``tags``: the splits the image is in (``dataset.match_tags("train")``).
+    * ``image_sha256``; ``splits``, ``sources``, ``tasks``, ``styles``, ``global_ids``:
+      sorted lists of the distinct values over the image's corpus samples (an image is in
+      one split and one source in practice, but nothing in a build forbids more).
+    * ``targets``: ``Detections``, one per corpus sample with a target, in
+      ``corpus_samples`` order: ``label`` the task, ``bounding_box`` FiftyOne's relative
+      ``[x, y, w, h]`` in [0, 1] of the stored image, from the sample's pixel xyxy
+      ``target.box`` (not clamped: a box the build let overshoot the border by up to a
+      pixel stays so); attributes ``key`` (the corpus sample's), ``split``, ``style``,
+      ``tokens`` (TiO's location tokens).
+    * ``corpus_samples``: a list of dicts, one per corpus sample of the image, sorted by
+      key: ``key``, ``split``, ``source``, ``task``, ``style``, ``style_index``, ``turn``,
+      ``repeat``, ``epoch``, ``weight``, ``record_id``, ``global_id``, ``src_text``,
+      ``tgt_text``, ``target_box`` (pixel xyxy in the stored image, or null),
+      ``target_tokens`` (or null), ``shard`` (the tar file holding it).
+
+    The dataset is persistent, its ``info["tio_data"]`` names the build (folder, recipe,
+    storage, fingerprint, media folder) and ``default_classes`` are the tasks with targets.
+    Deterministic: samples in ``image_sha256`` order, lists sorted, the same fields and
+    values for the same build whatever its storage mode (only the database's ids differ).
+    """
     detections = []
     for s in samples:
         if s["target_box"] is None:
@@ -427,7 +423,12 @@ def _create_dataset(
     progress: bool,
 ) -> bool:
     """Fill a temporary dataset, then put it under ``name``; True when it replaced one.
-    On any failure the temporary dataset is deleted and an old one stays."""
+    On any failure the temporary dataset is deleted and an old one stays.
+
+    Replacing is atomic for a reader: the dataset is filled under a temporary name (not
+    persistent, so FiftyOne drops it if the process dies), and only then is an existing
+    dataset of that name deleted (``overwrite``) and the new one renamed into place.
+    """
     dataset = fo.Dataset(f"{name}.loading-{writer_tag()}")  # not persistent until renamed
     try:
         _declare_fields(fo, dataset)

@@ -1,18 +1,8 @@
-"""The distributions of ``tio-data inspect`` and the inline SVG charts that draw them.
-
-Every distribution is read from the shard parquet files beside the tars (one metadata
-row per sample, :data:`tio_data.outputs.shard_files.SHARD_META_SCHEMA`) with polars, never by
-decoding an image, and aggregated in the query: memory is bounded by the number of
-histogram bins, not the number of samples.
-
-Token lengths are the real counts of TiO's tokenizer when the manifest holds them
-(``manifest["tokens"]``, :class:`tio_data.core.token_lengths.TokensReport`, written when the recipe
-names a tokenizer); otherwise they are a **proxy** computed from the texts
-(:data:`PROXY_PATTERN`), labelled as such wherever it is shown. Either way the report gets
-a :class:`TokenLengths` in the bins of :data:`tio_data.core.token_lengths.HISTOGRAM_EDGES`.
-
-Charts are plain SVG strings (no JavaScript, no fonts, no external reference), with
-every text escaped, and byte-identical for the same inputs (fixed number formats).
+"""The distributions of ``tio-data inspect`` and the inline SVG charts that draw them. Every
+distribution is aggregated by polars from the shard parquet files beside the tars, never
+by decoding an image, so memory is bounded by the histogram bins, not the samples. Charts
+are plain SVG strings (no JavaScript, fonts or external reference), every text escaped,
+byte-identical for the same inputs.
 """
 
 from __future__ import annotations
@@ -147,6 +137,14 @@ def shard_parquets(out: Path, manifest: Mapping[str, Any]) -> list[Path]:
 
 
 def read_distributions(out: Path, manifest: Mapping[str, Any]) -> Distributions:
+    """The distributions of the report, read from the build's shard parquet files.
+
+    Token lengths are the real counts of TiO's tokenizer when the manifest holds them
+    (``manifest["tokens"]``, :class:`tio_data.core.token_lengths.TokensReport`, written when the
+    recipe names a tokenizer); otherwise they are a **proxy** computed from the texts
+    (:data:`PROXY_PATTERN`), labelled as such wherever it is shown. Either way the report gets a
+    :class:`TokenLengths` in the bins of :data:`tio_data.core.token_lengths.HISTOGRAM_EDGES`.
+    """
     files = shard_parquets(out, manifest)
     samples: dict[tuple[str, str, str], int] = {}
     for c in manifest["counts"]:

@@ -1,20 +1,8 @@
 """``tio-data inspect``: a self-contained HTML report of a finished build, and contact
-sheets of one task's samples.
-
-The report is one HTML file: thumbnails inline as ``data:`` JPEGs, charts as inline SVG
-(:mod:`tio_data.tools.inspect_plots`), CSS in a ``<style>`` element, no JavaScript, no font
-or other external reference, and a Content-Security-Policy that lets the page load
-nothing but ``data:`` images. Every text from a dataset is HTML-escaped.
-
-Which samples are shown is a function of the build alone: the first ``per_task``
-samples of each split and task in shard order (the parquet beside each shard lists its
-samples in order). Only those samples are read from the tars: the parquet says which
-keys a shard holds, the tar's headers are walked (its data is skipped by seeking) and
-only the wanted members are read, so a big build costs one pass over the parquet
-columns and a few hundred members. Both storage modes are read through
-:func:`tio_data.outputs.shard_reader.expand_groups`. The box drawn is the sample's ``target.box``
-(pixel xyxy in the stored image's frame, ``image.width`` x ``image.height``), scaled to
-the thumbnail.
+sheets of one task's samples. The report is one HTML file that loads nothing (inline
+``data:`` thumbnails and SVG charts, no JavaScript, a Content-Security-Policy that allows
+only ``data:`` images, every dataset text escaped), and the samples shown are a function
+of the build alone, read without a pass over the images.
 """
 
 from __future__ import annotations
@@ -128,7 +116,17 @@ def _wanted_keys(
     {sample key: tar key prefix})`` (the prefix is the key itself for per-sample storage,
     ``img_`` + 32 hex of the source image's sha256 for grouped storage). Reads three
     parquet columns per shard and stops at the first shard after which every task is
-    complete."""
+    complete.
+
+    Which samples are shown is a function of the build alone: the first ``per_task`` samples of each
+    split and task in shard order (the parquet beside each shard lists its samples in order). Only
+    those samples are read from the tars: the parquet says which keys a shard holds, the tar's
+    headers are walked (its data is skipped by seeking) and only the wanted members are read, so a
+    big build costs one pass over the parquet columns and a few hundred members. Both storage modes
+    are read through :func:`tio_data.outputs.shard_reader.expand_groups`. The box drawn is the
+    sample's ``target.box`` (pixel xyxy in the stored image's frame, ``image.width`` x
+    ``image.height``), scaled to the thumbnail.
+    """
     grouped = manifest.get("storage", "per_sample") == "grouped"
     left = dict.fromkeys(tasks, per_task)
     wanted: list[tuple[Path, dict[str, str]]] = []

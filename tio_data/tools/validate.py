@@ -1,31 +1,7 @@
-"""Re-read a finished build and check everything the manifest promises.
-
-Per shard: its bytes and sha256 match the manifest; every member is ``{key}.jpg`` or
-``{key}.json``, both present for each key. An item is a sample (``storage:
-per_sample``) or an image group (``storage: grouped``: a valid :class:`ImageGroup`
-whose key is :func:`tio_data.outputs.shard_reader.group_key` of its image and epoch, unique in its
-split, and every sample of which has the group's ``image``), as the manifest's
-``storage`` says. The stored image's sha256 and size
-match its ``image``, and it decodes: each distinct image is decoded once per build,
-whichever samples and shards repeat it (verdicts are kept by sha256). Each sample is a
-valid :class:`Sample`, its key unique in the build, its split, epoch and recipe those of
-the shard; its target tokens parse strictly, agree with the pixel box, and the box lies
-inside the image; the source text has exactly the structure of TiO's prompt (one
-``#instruction:`` line, one ``#context:`` line, at most one ``#region:`` line); a
-training sample's image is not an evaluation image (by id or by the sha256 of its bytes,
-against ``evaluation_images.json``, whose hash the manifest holds). The shard's parquet
-holds one row per sample, the samples in shard order; its ``stats.json`` agrees with the
-shard and the manifest. Overall: the sample counts per split and per
-source/task/style, and the set of shard files, match the manifest.
-
-An export (``manifest.json`` of ``kind: export``, :mod:`tio_data.tools.box_language`) gets the same
-checks in its box language: each sample is an :class:`ExportedSample` whose
-``box_format`` is the manifest's; no TiO location token is left in its texts, every box
-they write decodes in that language and lies in the image; ``target.tokens`` decodes to
-one box within the language's error bound of ``target.box``; the parquet has the
-``box_format`` column; the files copied from the build (``rejects.jsonl``,
-``evaluation_images.json``) are the bytes the manifest hashed, and the training split is
-checked for evaluation images against them.
+"""Re-read a finished build (or an export) and check everything the manifest promises: each
+shard's bytes, every item and sample, the stored images (each distinct one decoded once),
+TiO's prompt structure, no evaluation image in training, the files beside each shard and
+the totals (:func:`validate_build`).
 """
 
 from __future__ import annotations
@@ -724,7 +700,32 @@ def _setup(out: Path, manifest: dict[str, Any], report: ValidationReport) -> _Bu
 
 def validate_build(out: Path) -> ValidationReport:
     """Check a build folder (or an export's); the report lists every problem found (empty
-    when valid)."""
+    when valid).
+
+    Per shard: its bytes and sha256 match the manifest; every member is ``{key}.jpg`` or
+    ``{key}.json``, both present for each key. An item is a sample (``storage: per_sample``) or an
+    image group (``storage: grouped``: a valid :class:`ImageGroup` whose key is
+    :func:`tio_data.outputs.shard_reader.group_key` of its image and epoch, unique in its split, and
+    every sample of which has the group's ``image``), as the manifest's ``storage`` says. The stored
+    image's sha256 and size match its ``image``, and it decodes: each distinct image is decoded once
+    per build, whichever samples and shards repeat it (verdicts are kept by sha256). Each sample is
+    a valid :class:`Sample`, its key unique in the build, its split, epoch and recipe those of the
+    shard; its target tokens parse strictly, agree with the pixel box, and the box lies inside the
+    image; the source text has exactly the structure of TiO's prompt (one ``#instruction:`` line,
+    one ``#context:`` line, at most one ``#region:`` line); a training sample's image is not an
+    evaluation image (by id or by the sha256 of its bytes, against ``evaluation_images.json``, whose
+    hash the manifest holds). The shard's parquet holds one row per sample, the samples in shard
+    order; its ``stats.json`` agrees with the shard and the manifest. Overall: the sample counts per
+    split and per source/task/style, and the set of shard files, match the manifest.
+
+    An export (``manifest.json`` of ``kind: export``, :mod:`tio_data.tools.box_language`) gets the
+    same checks in its box language: each sample is an :class:`ExportedSample` whose ``box_format``
+    is the manifest's; no TiO location token is left in its texts, every box they write decodes in
+    that language and lies in the image; ``target.tokens`` decodes to one box within the language's
+    error bound of ``target.box``; the parquet has the ``box_format`` column; the files copied from
+    the build (``rejects.jsonl``, ``evaluation_images.json``) are the bytes the manifest hashed, and
+    the training split is checked for evaluation images against them.
+    """
     report = ValidationReport(out)
     manifest = _read_manifest(out, report)
     build = None if manifest is None else _setup(out, manifest, report)
