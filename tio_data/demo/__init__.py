@@ -1,68 +1,9 @@
-"""Deterministic demo source trees in the official layouts of GuessWhat?! and InViG.
-
-Why this exists: the real sources are tens of gigabytes, need accounts or long downloads, and
-cannot be shipped with the project. The adapters, the end-to-end demo, the tests and the
-benchmarks still need inputs that look exactly like the published files: same file names, same
-key order, same box conventions, same split names, the same quirks (PNG data behind a ``.jpg``
-name, evaluation splits that reuse training images, dialogs whose last robot turn is not a
-question). :func:`write_demo_sources` writes such a tree from a seed, byte for byte the same on
-every run, in about a second, with images small enough to render fast but whose drawn objects sit
-exactly at the annotated boxes, so a visual check of a rendered sample is meaningful.
-
-Layout written under ``out_dir``::
-
-    DEMO.md                                    marker: a later run may overwrite this tree
-    coco/train2014/COCO_train2014_{id:012d}.jpg
-    coco/val2014/COCO_val2014_{id:012d}.jpg    ~10% of the COCO files hold PNG data
-    openimages/{train,validation,test}/{hex16}.jpg
-    guesswhat/guesswhat.{train,valid,test}.jsonl.gz          variant "image" (primary)
-    invig/data/{train,validation,test}-00000-of-00001.parquet  hub schema 1 (primary)
-    variants/guesswhat-picture/guesswhat.{train,valid,test}.jsonl.gz   variant "picture"
-    variants/guesswhat-hub/data/{train,validation,test}-00000-of-00001.parquet
-    variants/invig-hub-v2/data/{train,validation,test}-00000-of-00001.parquet
-    variants/invig-hub-v3/data/{train,validation,test}-00000-of-00001.parquet
-    variants/invig-raw/{train,valid,test}.jsonl
-    EXPECTED_REJECTS.jsonl                     only with ``bad_records=True``
-
-Counts, multiplied by ``scale``: GuessWhat?! 120 / 24 / 24 games (train / valid / test) on COCO
-2014 images, about 3 games per image, about 85% with status ``success``; about 10% of the valid
-and test games are on a train2014 image that also has train games, so that evaluation-image
-exclusion has something to exclude. InViG 100 / 16 / 16 referred objects on OpenImages images,
-1-2 per image, about 10% of the validation/test records on a train image. Every variant holds
-the same games/records as its primary tree (same ids, images, dialogs, boxes) in another format,
-in the same order; images are written once and shared. The formats:
-
-- GuessWhat?! "image" (primary): one game per line, keys in the order of a real line
-  (``status, qas, questioner_id, timestamp, image, object_id, objects, id``), COCO xywh pixels.
-- GuessWhat?! "picture": ``dialogue_id``/``picture_id``/``picture``, ``qas`` as ``q``/``a``,
-  ``objects`` a dict keyed by the object id as a string, with ``iscrowd``.
-- GuessWhat?! hub copy: one row per game, target box as pixel xyxy, raw parts as JSON strings.
-- InViG hub schema 1 (primary, what TiO trained on): one row per referred object, pixel xyxy,
-  ``dialog`` pairs whose first pair is ``["", request]``; about 15% of the dialogs end on a robot
-  statement rather than a question (TiO's renderer drops that turn).
-- InViG hub schema 2: dialog, box and the image file embedded (HF ``Image`` struct).
-- InViG hub schema 3: one row per image, ``ref_list`` with boxes normalized to [0, 1].
-- InViG raw release: jsonl with ``ref_exp``/``questions``/``answers``; valid/test add candidates.
-
-The hub parquet files carry the ``huggingface`` schema metadata, so ``datasets`` decodes
-``image`` columns as images, as it does for the real files.
-
-Images: a solid or two-colour gradient background; each object is a filled rectangle in its
-category's colour (:data:`CATEGORIES`) with a 1 px darker outline, covering exactly the pixels of
-its box (``round(x) .. round(x + w) - 1``). Objects are drawn in order of decreasing area (ties in
-list order), so small objects stay visible. With ``images=DemoImages(style="photo")`` the images
-are photo-like JPEGs of real sizes instead (COCO 640x480, OpenImages 1024 px and up; textured
-backgrounds and textured objects, still exactly at their boxes; see
-:mod:`tio_data.demo.photos`), for benchmarks whose codec costs must be those of real photos.
-
-With ``bad_records=True`` one bad record per rejection reason is appended after the good records
-of the primary train files and of the GuessWhat?! valid file, and listed in
-``EXPECTED_REJECTS.jsonl`` (reason codes and positions as the build reports them); the GuessWhat?!
-train file then ends with a truncated gzip member, the valid file with a member whose CRC32 fails,
-and the images some records point at (a directory, a decompression bomb, a TIFF) are new files
-under ``coco/train2014/`` (see :mod:`tio_data.demo.bad_records`). Planting happens after
-everything else, so every other file, and every good record and image, is byte-identical to the
-tree written without ``bad_records``.
+"""Deterministic demo source trees in the official layouts of every source the adapters read
+(:data:`SOURCES`). The real sources are tens of gigabytes, need accounts or long downloads
+and cannot be shipped, yet the adapters, the end-to-end demo, the tests and the benchmarks
+need inputs that look exactly like the published files, quirks included (PNG data behind a
+``.jpg`` name, evaluation splits that reuse training images). :func:`write_demo_sources`
+writes such a tree from a seed, the same bytes on every run.
 """
 
 from __future__ import annotations
@@ -153,6 +94,24 @@ def write_demo_sources(
     :data:`SOURCES`) writes only some sources; each source draws from its own seeded stream,
     so their files are the same as in the full tree. ``workers`` is the number of processes
     that render photo images (None: one per core, 0: this process); it never changes a byte.
+
+    The tree holds ``DEMO.md`` (the marker: a later run may overwrite this tree), each
+    source's files in its official layout (the writers of the source modules say which),
+    ``variants/`` (the other published layouts of a source, holding the same records in
+    the same order) and, with ``bad_records``, ``EXPECTED_REJECTS.jsonl``.
+
+    Images: a solid or two-colour gradient background; each object is a filled rectangle in its
+    category's colour (:data:`CATEGORIES`) with a 1 px darker outline, covering exactly the pixels
+    of its box (``round(x) .. round(x + w) - 1``). Objects are drawn in order of decreasing area
+    (ties in list order), so small objects stay visible. With ``images=DemoImages(style="photo")``
+    the images are photo-like JPEGs of real sizes instead (:mod:`tio_data.demo.photos`), still
+    exactly at their boxes, for benchmarks whose codec costs must be those of real photos.
+
+    With ``bad_records=True`` one bad record per rejection reason is appended after the good records
+    of each source's primary files and listed in ``EXPECTED_REJECTS.jsonl`` (reason codes and
+    positions as the build reports them; see :mod:`tio_data.demo.bad_records` and each source's
+    writer). Planting happens after everything else, so every other file, and every good record
+    and image, is byte-identical to the tree written without ``bad_records``.
     """
     if scale < 1:
         raise ValueError(f"scale must be >= 1, got {scale}")

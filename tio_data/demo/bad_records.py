@@ -1,35 +1,7 @@
 """Bad records planted after every good record, one per rejection reason, with their rejects.
-
-Why: a build promises that every record it reads is used or rejected with a reason at its
-position. The demo tree makes that promise checkable end to end: each planted record comes with
-the reject the build must report for it (source, file, line or row, reason code), listed in
-``EXPECTED_REJECTS.jsonl``. Planting happens after every good record of every split, so good
-records and images are byte-identical with or without it.
-
-What is planted where (the order of the lists below is the order in the files):
-
-* ``guesswhat/guesswhat.train.jsonl.gz`` (variant "image"), after the good games, one line per
-  case of :func:`_gw_read_cases`, :func:`_gw_path_and_image_cases` and
-  :func:`_gw_value_cases` (bytes that do not parse; image paths that leave the sources root or
-  name a directory, a decompression bomb, a TIFF behind a ``.jpg`` name; malformed or
-  inconsistent image ids; utterances with a location token or a lone surrogate; boxes that
-  are not numbers, overflow or quantize to nothing; a width of ``1e400``; a line over the
-  recipe's default ``limits.max_record_bytes``), then a gzip member cut short so that no line
-  of it can be decoded (one ``file_unreadable`` at its first line).
-* ``guesswhat/guesswhat.valid.jsonl.gz``, an evaluation file, in members of its own after the
-  good games: one rejected game on a training image (a rejected evaluation record must still
-  keep its image out of train), then a member of two good-looking games on training images
-  whose CRC32 fails. That member is padded past one decompression chunk of the reader, so
-  its lines are delivered before its trailer is checked: the scan must retract them
-  (``file_unreadable`` at each line, their images still evaluation images), and the reader
-  reports the unread rest at the next line. It lives in the evaluation file because in the
-  train file it would hide the truncated member (a reader stops at the first failed member).
-* ``invig/data/train-00000-of-00001.parquet`` (hub schema 1), after the good rows, one row per
-  case of :func:`_plant_invig`.
-
-What planted records point at (a directory named like an image, the bomb, the TIFF) is new
-under ``coco/train2014/``, with image ids no good record uses; the paths that lead outside the
-tree name nothing that exists, and nothing is written outside it.
+A build promises that every record it reads is used or rejected with a reason at its
+position; each planted record comes with the reject the build must report for it
+(``EXPECTED_REJECTS.jsonl``), which makes that promise checkable end to end.
 """
 
 from __future__ import annotations
@@ -208,7 +180,21 @@ def _plant_guesswhat(
     templates: list[_ImageSpec],
     w: _GuessWhatSplitWriters,
 ) -> list[dict[str, Any]]:
-    """Append one bad game per case to the primary train file, then a truncated member."""
+    """Append one bad game per case to the primary train file, then a truncated member.
+
+    * ``guesswhat/guesswhat.train.jsonl.gz`` (variant "image"), after the good games, one line per
+      case of :func:`_gw_read_cases`, :func:`_gw_path_and_image_cases` and
+      :func:`_gw_value_cases` (bytes that do not parse; image paths that leave the sources root or
+      name a directory, a decompression bomb, a TIFF behind a ``.jpg`` name; malformed or
+      inconsistent image ids; utterances with a location token or a lone surrogate; boxes that
+      are not numbers, overflow or quantize to nothing; a width of ``1e400``; a line over the
+      recipe's default ``limits.max_record_bytes``), then a gzip member cut short so that no line
+      of it can be decoded (one ``file_unreadable`` at its first line).
+
+    What planted records point at (a directory named like an image, the bomb, the TIFF) is new
+    under ``coco/train2014/``, with image ids no good record uses; the paths that lead outside the
+    tree name nothing that exists, and nothing is written outside it.
+    """
     p = _GwPlanter(run, rng, ids, templates[0])
     planted = _gw_read_cases(p) + _gw_path_and_image_cases(p) + _gw_value_cases(p)
     rejects = []
@@ -234,7 +220,17 @@ def _plant_guesswhat_eval(
     rejected game on a training image, then a CRC-failed member of two good games.
 
     ``images`` are training images, best ones no good evaluation game is on, so that only
-    these rejects make them evaluation images."""
+    these rejects make them evaluation images.
+
+    ``guesswhat/guesswhat.valid.jsonl.gz`` is an evaluation file, hence the members of its own after
+    the good games: one rejected game on a training image (a rejected evaluation record must still
+    keep its image out of train), then a member of two good-looking games on training images
+    whose CRC32 fails. That member is padded past one decompression chunk of the reader, so
+    its lines are delivered before its trailer is checked: the scan must retract them
+    (``file_unreadable`` at each line, their images still evaluation images), and the reader
+    reports the unread rest at the next line. It lives in the evaluation file because in the
+    train file it would hide the truncated member (a reader stops at the first failed member).
+    """
     rel = _gw_primary_rel(split)
     p = _GwPlanter(run, rng, ids, images[0])
 

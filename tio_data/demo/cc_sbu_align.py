@@ -1,19 +1,5 @@
-"""MiniGPT-4's ``cc_sbu_align`` in its published layout::
-
-    cc_sbu_align/filter_cap.json     {"annotations": [{"image_id": "7", "caption": "..."}]},
-                                     indented by 2, UTF-8 as is (like the real file)
-    cc_sbu_align/image/{image_id}.jpg
-
-Image ids are small integers written as strings, as in the real file. The captions describe
-the objects drawn in the image (filled rectangles, :mod:`tio_data.demo.scene`). Among the good
-entries, one image per unit of scale has a second, different caption later in the file (the
-copies of ``filter_cap.json`` that repeat an ``image_id``): both are records.
-
-With ``bad_records``, after the good entries: an identical copy of the first entry
-(``duplicate_record``), an entry whose image does not exist (``image_missing``), an empty
-caption (``caption_empty``), a caption that is not a string (``record_invalid``), a malformed
-image id (``image_id_malformed``) and a caption with a location token
-(``text_has_location_token``).
+"""MiniGPT-4's ``cc_sbu_align`` in its published layout (``filter_cap.json`` and its
+images), with the repeated image ids of the real copies.
 """
 
 from __future__ import annotations
@@ -73,7 +59,23 @@ def _bad_entries(
 def write_cc_sbu_align(
     run: _Run, scale: int, bad_records: bool, rejects: list[dict[str, Any]]
 ) -> dict[str, int]:
-    """``filter_cap.json`` and its images; returns good records per ``source/split``."""
+    """``filter_cap.json`` and its images; returns good records per ``source/split``::
+
+        cc_sbu_align/filter_cap.json     {"annotations": [{"image_id": "7", "caption": "..."}]},
+                                         indented by 2, UTF-8 as is (like the real file)
+        cc_sbu_align/image/{image_id}.jpg
+
+    Image ids are small integers written as strings, as in the real file. The captions describe
+    the objects drawn in the image (filled rectangles, :mod:`tio_data.demo.scene`). Among the good
+    entries, one image per unit of scale has a second, different caption later in the file (the
+    copies of ``filter_cap.json`` that repeat an ``image_id``): both are records.
+
+    With ``bad_records``, after the good entries: an identical copy of the first entry
+    (``duplicate_record``), an entry whose image does not exist (``image_missing``), an empty
+    caption (``caption_empty``), a caption that is not a string (``record_invalid``), a malformed
+    image id (``image_id_malformed``) and a caption with a location token
+    (``text_has_location_token``).
+    """
     rng = random.Random(f"{run.seed}:cc_sbu_align")
     ids = _Ids(rng, rng.randint(1, 20), 6)
     images = [_new_image(run, rng, ids) for _ in range(CC_SBU_IMAGES * scale)]

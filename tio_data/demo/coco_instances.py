@@ -1,30 +1,5 @@
-"""COCO instances (``instances_train2014.json``) on generated COCO train2014 images.
-
-Layout written (``run.root`` relative)::
-
-    coco/annotations/instances_train2014.json   the official document: info, images,
-                                                licenses, annotations, categories
-    coco/train2014/COCO_train2014_{id:012d}.jpg the images, their objects drawn at the boxes
-
-As in the real file: one line of JSON, ``annotations`` not grouped by image (shuffled),
-each with ``segmentation`` (the box as a polygon), ``area``, ``iscrowd`` (1 on about one
-box in ten), ``image_id``, ``bbox`` COCO ``[x, y, w, h]`` pixels (integers or 2-decimal
-floats), ``category_id``, ``id``; ``categories`` last, with every demo category (so that a
-record has absent categories to ask about). Image and annotation ids start at 3e11, above
-every other demo's (GuessWhat?! below 3e5 x scale, RefCOCO from 9e8, LLaVA from 1e11,
-VisDial from 2e11), so no COCO photo of this demo is another demo's.
-
-Bad records (``bad_records=True``), appended after the good entries of each array (good
-images and entries are the same without them), each with the reject the build reports
-(``row``: the entry's index in ``images``, or in ``annotations`` for an orphan annotation):
-
-* an annotation whose ``image_id`` is in no ``images`` entry: ``image_info_missing``;
-* an image entry whose file does not exist: ``image_missing``;
-* an image whose annotation names no category: ``label_unknown``;
-* an image with a box past its right edge: ``box_outside_image``;
-* an image entry without annotations: ``objects_empty``;
-* and a dangling image file (under train2014, named by no entry), which is not read and
-  not a reject.
+"""COCO instances (``instances_train2014.json``) on generated COCO train2014 images: the
+official document in one line of JSON, annotations not grouped by image, categories last.
 """
 
 from __future__ import annotations
@@ -100,7 +75,22 @@ def _annotation(
 def write_coco_instances(
     run: _Run, scale: int, bad_records: bool, rejects: list[dict[str, Any]]
 ) -> dict[str, int]:
-    """The instances file and its images (module docstring); returns good images per split."""
+    """The instances file and its images; returns good images per split.
+
+    Layout written (``run.root`` relative)::
+
+        coco/annotations/instances_train2014.json   the official document: info, images,
+                                                    licenses, annotations, categories
+        coco/train2014/COCO_train2014_{id:012d}.jpg the images, their objects drawn at the boxes
+
+    As in the real file: one line of JSON, ``annotations`` not grouped by image (shuffled),
+    each with ``segmentation`` (the box as a polygon), ``area``, ``iscrowd`` (1 on about one
+    box in ten), ``image_id``, ``bbox`` COCO ``[x, y, w, h]`` pixels (integers or 2-decimal
+    floats), ``category_id``, ``id``; ``categories`` last, with every demo category (so that a
+    record has absent categories to ask about). Image and annotation ids start at 3e11, above
+    every other demo's (GuessWhat?! below 3e5 x scale, RefCOCO from 9e8, LLaVA from 1e11,
+    VisDial from 2e11), so no COCO photo of this demo is another demo's.
+    """
     rng = random.Random(f"{run.seed}:coco_instances")
     image_ids = _Ids(rng, ID_START + rng.randint(0, 1000), 50)
     ann_ids = _Ids(rng, ID_START + rng.randint(0, 1000), 20)
@@ -141,7 +131,20 @@ def _plant(
     annotations: list[dict[str, Any]],
     rejects: list[dict[str, Any]],
 ) -> None:
-    """Append the bad entries (module docstring) and their expected rejects."""
+    """Append the bad entries and their expected rejects.
+
+    Bad records (``bad_records=True``), appended after the good entries of each array (good
+    images and entries are the same without them), each with the reject the build reports
+    (``row``: the entry's index in ``images``, or in ``annotations`` for an orphan annotation):
+
+    * an annotation whose ``image_id`` is in no ``images`` entry: ``image_info_missing``;
+    * an image entry whose file does not exist: ``image_missing``;
+    * an image whose annotation names no category: ``label_unknown``;
+    * an image with a box past its right edge: ``box_outside_image``;
+    * an image entry without annotations: ``objects_empty``;
+    * and a dangling image file (under train2014, named by no entry), which is not read and
+      not a reject.
+    """
 
     def bad_image(reason: str, spec: _ImageSpec) -> None:
         rejects.append(_reject(SOURCE, INSTANCES_REL, reason, row=len(images)))

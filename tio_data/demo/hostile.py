@@ -1,29 +1,9 @@
-"""Hostile inputs, written by the project's own code into a demo source tree.
-
-Why this exists: the build promises that no input, however malformed or malicious, makes it
-crash, hang, read outside the sources root, or put an evaluation image into the training
-split. A promise like that is only worth the inputs it was tested against, and those inputs
-must be reproducible: this module writes them. Each function adds one hostile file or record
-to a tree written by :func:`tio_data.demo.write_demo_sources` (or writes one hostile file
-anywhere) and returns what a check needs: where the record is (file, line or row), the reject
-reason the build must report for it (or that it must be accepted), the record and image ids.
-
-What it can write:
-
-* records: JSON lines and hub-v1 parquet rows appended to a split's primary file through
-  :class:`GuessWhatFile` / :class:`InvigFile`, built from a real record of the tree
-  (:func:`guesswhat_train_only_images`, :func:`invig_train_only_rows`) so that only the
-  hostile part differs; raw lines no JSON encoder writes (:func:`deep_json_line`,
-  :func:`long_integer_line`, :func:`oversized_line`); a gzip member that fails its CRC
-  (:func:`gzip_member_with_bad_crc`);
-* images: decompression bombs (:func:`write_bomb_jpeg`, a tiny JPEG whose header claims a
-  huge size; :func:`write_bomb_png`, a real PNG of zero rows written without ever holding
-  its pixels), 16-bit PNGs (:func:`write_png`), an EXIF-rotated JPEG
-  (:func:`write_exif_rotated_jpeg`), a secret outside the root whose reading would show
-  (:func:`write_secret_jpeg`), FIFOs (:func:`make_fifo`);
-* recipes: a billion-laughs YAML document (:func:`billion_laughs_yaml`).
-
-Everything is deterministic: the same tree and calls give the same bytes.
+"""Hostile inputs, written by the project's own code into a demo source tree. The build
+promises that no input, however malformed or malicious, makes it crash, hang, read outside
+the sources root, or put an evaluation image into the training split; such a promise is
+only worth the inputs it was tested against, so they are reproducible: each function adds
+one hostile file or record to a demo tree (records, images, FIFOs, recipes) and returns
+where it is and what the build must report for it. The same calls give the same bytes.
 """
 
 from __future__ import annotations

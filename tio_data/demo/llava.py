@@ -1,29 +1,6 @@
-"""LLaVA instruction data on COCO 2017 images, in the layout of ``LLaVA-Instruct-150K``.
-
-Written under the tree's root::
-
-    llava/conversation_58k.json         multi-turn Q&A, "<image>" after the first question
-                                        (before it in every 4th record)
-    llava/complex_reasoning_77k.json    one question (two in every 4th record), "<image>" before
-    llava/detail_23k.json               one request, a long answer with blank lines
-    llava/llava_instruct_150k.json      the three above merged and shuffled, as the real file
-                                        merges them: an image id occurs up to three times
-    coco/train2017/{id:012d}.jpg        the images (every 10th holds PNG data, as in COCO)
-    coco/train2014/COCO_train2014_{id:012d}.jpg   every 5th image only under its COCO 2014 name
-                                        (the adapter's fallback for the same photo)
-    variants/llava-truncated/conversation_58k.json   with ``bad_records``: the same document
-                                        cut in the middle of an item
-
-Each file is one JSON list indented by 4, items ``{id, image, conversations}`` with ``id`` the
-12-digit COCO id as a string. Image ids start at 100,000,000,000, far above any id of the
-GuessWhat?! demo (which start below 2,000 with gaps of at most 4,000 per image), so the two
-sources never share a photo by accident. Texts talk about the objects drawn in the image
-(filled rectangles, :mod:`tio_data.demo.scene`).
-
-With ``bad_records``, one bad item per reject reason of the adapter is appended to
-``conversation_58k.json`` after its good items (:func:`_bad_items`); the truncated variant's
-expected reject (``file_unreadable`` at the row of the cut item) is not in the tree's list,
-which holds the primary files' only.
+"""LLaVA instruction data on COCO 2017 images, in the layout of ``LLaVA-Instruct-150K``: the
+three files, their merge with repeated image ids, and the images under their COCO 2017
+or COCO 2014 names.
 """
 
 from __future__ import annotations
@@ -225,7 +202,33 @@ def _bad_items(
 @demo_writer("llava", order=4, folders=("llava",))
 def write_llava(run: _Run, scale: int, bad_records: bool, rejects: list[dict]) -> dict[str, int]:
     """The four LLaVA files (and their images); returns good records per ``source/split``,
-    the recipe's source names being the task names (``llava_conversation_58k``, ...)."""
+    the recipe's source names being the task names (``llava_conversation_58k``, ...).
+
+    Written under the tree's root::
+
+        llava/conversation_58k.json         multi-turn Q&A, "<image>" after the first question
+                                            (before it in every 4th record)
+        llava/complex_reasoning_77k.json    one question (two in every 4th record), "<image>" before
+        llava/detail_23k.json               one request, a long answer with blank lines
+        llava/llava_instruct_150k.json      the three above merged and shuffled, as the real file
+                                            merges them: an image id occurs up to three times
+        coco/train2017/{id:012d}.jpg        the images (every 10th holds PNG data, as in COCO)
+        coco/train2014/COCO_train2014_{id:012d}.jpg   every 5th image only under its COCO 2014 name
+                                            (the adapter's fallback for the same photo)
+        variants/llava-truncated/conversation_58k.json   with ``bad_records``: the same document
+                                            cut in the middle of an item
+
+    Each file is one JSON list indented by 4, items ``{id, image, conversations}`` with ``id`` the
+    12-digit COCO id as a string. Image ids start at 100,000,000,000, far above any id of the
+    GuessWhat?! demo (which start below 2,000 with gaps of at most 4,000 per image), so the two
+    sources never share a photo by accident. Texts talk about the objects drawn in the image
+    (filled rectangles, :mod:`tio_data.demo.scene`).
+
+    With ``bad_records``, one bad item per reject reason of the adapter is appended to
+    ``conversation_58k.json`` after its good items (:func:`_bad_items`); the truncated variant's
+    expected reject (``file_unreadable`` at the row of the cut item) is not in the tree's list,
+    which holds the primary files' only.
+    """
     rng = random.Random(f"{run.seed}:llava")
     ids = _Ids(rng, _ID_START + rng.randint(0, 1000), 400)
     n_images = LLAVA_RECORDS["conversation_58k"] * scale

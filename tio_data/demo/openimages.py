@@ -1,38 +1,5 @@
-"""OpenImages boxes in the official CSV layout, on OpenImages images shared with InViG's folder.
-
-Layout written (``run.root`` relative)::
-
-    openimages/oidv6-train-annotations-bbox.csv    the boxes (V6 names), not sorted by ImageID
-    openimages/validation-annotations-bbox.csv
-    openimages/test-annotations-bbox.csv
-    openimages/class-descriptions-boxable.csv      V6 class list: no header, label-id order
-    openimages/{train,validation,test}/{ImageID}.jpg
-    variants/openimages-v7/                        the same boxes; oidv7-class-descriptions-
-                                                   boxable.csv (header, sorted by name,
-                                                   disambiguated names such as Ball (Object))
-    variants/openimages-v5/                        the same boxes, the train file under its
-                                                   V4/V5 name train-annotations-bbox.csv
-
-The CSVs sit beside the image folders, as in a download of the release (the recipe's
-``path: openimages``, images default ``openimages``). Every variant holds the same good
-rows in the same order, and every category a box uses has the same display name in both
-class lists, so all three give the same records.
-
-What the files have, as the real ones do: rows grouped by label (an image's rows scattered
-through the file), normalized coordinates in the order ``XMin, XMax, YMin, YMax`` rounded to
-6 decimals, some with the float noise of a pandas rewrite (``0.8370000000000001``), boxes
-touching the left or top border written in exponent notation (``1.9e-05``), ``Source`` among
-``xclick``/``freeform``/``activemil``, and the five flag columns. Images have 1-3 categories
-with 1-3 boxes each, drawn exactly at their boxes (:mod:`tio_data.demo.scene`).
-
-Image ids never collide with InViG's (both write ``openimages/{split}/``): an id whose file
-already exists in any split is never handed out, and both draw 64-bit ids from their own seeded
-streams.
-
-With ``bad_records``, rows planted after the good rows of the primary train CSV (see
-:func:`_plant`), each with the reject the build must report at its line; besides them a blank
-line (counter ``csv/blank_lines``) and a degenerate box on a good image (dropped, counter
-``box_dropped/box_degenerate``), which are not rejects.
+"""OpenImages boxes in the official CSV layout (V6 names, with V7 and V5 variants), on
+OpenImages images shared with InViG's folder; rows grouped by label as in the real files.
 """
 
 from __future__ import annotations
@@ -220,7 +187,37 @@ def _split_lines(
 def write_openimages(
     run: _Run, scale: int, bad_records: bool, rejects: list[dict[str, Any]]
 ) -> dict[str, int]:
-    """Every OpenImages file (see the module docstring); returns good images per split."""
+    """Every OpenImages file; returns good images per split.
+
+    Layout written (``run.root`` relative)::
+
+        openimages/oidv6-train-annotations-bbox.csv    the boxes (V6 names), not sorted by ImageID
+        openimages/validation-annotations-bbox.csv
+        openimages/test-annotations-bbox.csv
+        openimages/class-descriptions-boxable.csv      V6 class list: no header, label-id order
+        openimages/{train,validation,test}/{ImageID}.jpg
+        variants/openimages-v7/                        the same boxes; oidv7-class-descriptions-
+                                                       boxable.csv (header, sorted by name,
+                                                       disambiguated names such as Ball (Object))
+        variants/openimages-v5/                        the same boxes, the train file under its
+                                                       V4/V5 name train-annotations-bbox.csv
+
+    The CSVs sit beside the image folders, as in a download of the release (the recipe's
+    ``path: openimages``, images default ``openimages``). Every variant holds the same good
+    rows in the same order, and every category a box uses has the same display name in both
+    class lists, so all three give the same records.
+
+    What the files have, as the real ones do: rows grouped by label (an image's rows scattered
+    through the file), normalized coordinates in the order ``XMin, XMax, YMin, YMax`` rounded to
+    6 decimals, some with the float noise of a pandas rewrite (``0.8370000000000001``), boxes
+    touching the left or top border written in exponent notation (``1.9e-05``), ``Source`` among
+    ``xclick``/``freeform``/``activemil``, and the five flag columns. Images have 1-3 categories
+    with 1-3 boxes each, drawn exactly at their boxes (:mod:`tio_data.demo.scene`).
+
+    Image ids never collide with InViG's (both write ``openimages/{split}/``): an id whose file
+    already exists in any split is never handed out, and both draw 64-bit ids from their own seeded
+    streams.
+    """
     rng = random.Random(f"{run.seed}:openimages")
     images = _Images(run, rng)
     lines: dict[str, list[str]] = {}
@@ -264,7 +261,13 @@ def _plant(
     Rows on a good train image (its record keeps its good boxes), then images of their own:
     one whose file does not exist (two rows, one reject at the first), one whose only box
     quantizes to no region (a new image file, drawn without objects: a box that narrow
-    covers no pixel)."""
+    covers no pixel).
+
+    With ``bad_records``, rows planted after the good rows of the primary train CSV (see
+    :func:`_plant`), each with the reject the build must report at its line; besides them a blank
+    line (counter ``csv/blank_lines``) and a degenerate box on a good image (dropped, counter
+    ``box_dropped/box_degenerate``), which are not rejects.
+    """
     key, person = image.key, LABELS["Person"]
     box = _valid_box(rng, image)
     flags = "0,0,0,0,0"

@@ -1,28 +1,8 @@
 """Photo-like demo images: real photo sizes and real JPEG costs, objects still at their boxes.
-
-Why this exists: the default demo images are 96-256 px and mostly flat colour, so decoding and
-encoding them costs a small fraction of what real COCO or OpenImages photos cost, and a benchmark
-on them hides where a build's time goes (the same build is several times faster on them).
-``DemoImages(style="photo")`` makes the demo write JPEGs of the sizes the real datasets have
-(COCO 640x480, 480x640, 640x427; OpenImages 1024 px and up on the long side) whose content has
-the statistics that set a JPEG codec's cost: texture at every scale (1/f noise, as natural
-images have), smooth lighting, clutter shapes and film grain, so that the files come out near
-the real mean sizes (COCO about 150 KB, OpenImages about 300-600 KB).
-
-Speed: a bank of large noise textures is computed once per process from the seed (under a
-second); each image is then a few C-level Pillow operations on random crops of it (a colour
-transform through a lookup table, a blend with a lighting field, textured shapes pasted through
-masks) plus its JPEG encode: about 5 ms for a COCO-size image, 15 ms for an OpenImages one.
-:class:`PhotoRenderer` spreads the images over worker processes; every image depends only on
-the seed and its own spec, so the bytes do not depend on the number of workers or the order of
-the work. Workers are spawned, so a script that writes photo trees needs the usual
-``if __name__ == "__main__":`` guard.
-
-The demo's invariant holds: each object is a rectangle covering exactly the pixels of its box
-(``round(x) .. round(x + w) - 1``), with its category's 1 px darker outline, filled with its
-category colour plus a low-amplitude texture (zero mean before clipping at 0 and 255, standard
-deviation :data:`OBJECT_TEXTURE_STD`), drawn in order of decreasing area; a decoded box interior
-therefore averages to its category colour.
+The default demo images are small and mostly flat colour, so a benchmark on them hides
+where a build's time goes; ``DemoImages(style="photo")`` writes JPEGs of the real
+datasets' sizes whose content has the statistics that set a codec's cost (1/f texture,
+smooth lighting, clutter, grain), so that the files come out near the real mean sizes.
 """
 
 from __future__ import annotations
@@ -210,7 +190,17 @@ def _triples(rng: random.Random, lo: float, hi: float) -> np.ndarray:
 
 
 def render_photo(spec: _ImageSpec, seed: int, images: DemoImages, family: Family) -> bytes:
-    """The JPEG of ``spec`` in the photo style; a pure function of its arguments."""
+    """The JPEG of ``spec`` in the photo style; a pure function of its arguments.
+
+    A bank of large noise textures is computed once per process from the seed; each image
+    is then a few C-level Pillow operations on random crops of it (a colour transform
+    through a lookup table, a blend with a lighting field, textured shapes pasted through
+    masks) plus its JPEG encode. The demo's invariant holds: each object is a rectangle
+    covering exactly the pixels of its box (``round(x) .. round(x + w) - 1``), with its
+    category's 1 px darker outline, filled with its category colour plus a low-amplitude
+    texture (zero mean before clipping at 0 and 255, standard deviation
+    :data:`OBJECT_TEXTURE_STD`), drawn in order of decreasing area; a decoded box interior
+    therefore averages to its category colour."""
     bank = _texture_bank(seed, images.bank_side)
     rng = random.Random(f"{seed}:photo:{spec.rel_path}")
     w, h, side = spec.width, spec.height, bank.side
@@ -284,7 +274,9 @@ class PhotoRenderer:
     :meth:`submit` queues an image (at most a few per worker wait, so memory stays flat);
     :meth:`wait` blocks until one file is written, so it can be read back; :meth:`close`
     waits for all of them and re-raises the first error. The bytes of every file are the same
-    whatever ``workers`` is.
+    whatever ``workers`` is: every image depends only on the seed and its own spec. Workers
+    are spawned, so a script that writes photo trees needs the usual
+    ``if __name__ == "__main__":`` guard.
     """
 
     def __init__(self, seed: int, images: DemoImages, workers: int | None = None) -> None:

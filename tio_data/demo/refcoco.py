@@ -1,33 +1,5 @@
-"""RefCOCO, RefCOCO+ and RefCOCOg refs on COCO train2014 images, in the ``refer`` layout and
-as the hub copy.
-
-Written under the tree's root (``{n}`` multiplied by ``scale``)::
-
-    refcoco/refcoco/refs(unc).p, instances.json     train 40 / val 8 / testA 6 / testB 6 refs
-    refcoco/refcoco+/refs(unc).p, instances.json    RefCOCO's objects and splits, other words
-    refcoco/refcocog/refs(umd).p, refs(google).p, instances.json
-                                                    umd: train 40 / val 8 / test 8 refs;
-                                                    google: the same refs, test -> val
-    variants/refcoco-hub/data/{train,validation,testA,testB}-00000-of-00001.parquet
-                                                    RefCOCO's refs as ``jxu124/refcoco`` rows
-    variants/refcoco-broken/refs(unc).p, instances.json   (bad_records only) a cut pickle
-    coco/train2014/COCO_train2014_{id:012d}.jpg     the images (about 10% PNG data)
-
-As in the real files: refs are a pickled list of dicts (protocol 2, the key order of a real
-ref); each sentence has ``raw`` (as typed: capitals, ``w`` for "with", double spaces),
-``sent`` (lower-cased, normalized) and ``tokens``; a ref's ``file_name`` names the ref
-(``..._{k}.jpg``), not an image; ``instances.json`` has every object of every image of the
-dataset, segmentations included; RefCOCO+ refers to RefCOCO's objects with the same splits and
-no location words. About 10% of every evaluation split's refs are on an image that also has
-train refs, so that leakage control has train refs to exclude. Image ids start at 900000000
-and annotation ids at 950000000, far above the GuessWhat?! demo's (which start below 2,000 and
-grow by at most 4,000 per image), so the two never name the same image.
-
-Bad records (``bad_records=True``), planted after every good one (good refs, rows and images
-are the same without them): appended to ``refcoco/refcoco/refs(unc).p`` (see
-:func:`_plant_refs`); appended to the hub's train file, a row whose ``bbox`` is not its
-annotation's and a row of another split; and the ``variants/refcoco-broken`` folder, whose
-pickle is cut in half. The expected rejects name the recipe source ``refcoco``.
+"""RefCOCO, RefCOCO+ and RefCOCOg refs on COCO train2014 images, in the ``refer`` layout
+(pickled refs beside ``instances.json``) and as the hub copy.
 """
 
 from __future__ import annotations
@@ -379,9 +351,38 @@ def _reject(file: str, reason: str, row: int) -> dict[str, Any]:
 def write_refcoco(
     run: _Run, scale: int, bad_records: bool, rejects: list[dict[str, Any]]
 ) -> dict[str, int]:
-    """Every RefCOCO-family file (see the module docstring); returns the good refs per
+    """Every RefCOCO-family file; returns the good refs per
     ``"{source}/{split}"`` as a build names them (``refcoco``, ``refcocoplus``, ``refcocog``;
-    ``val`` as ``validation``)."""
+    ``val`` as ``validation``).
+
+    Written under the tree's root (``{n}`` multiplied by ``scale``)::
+
+        refcoco/refcoco/refs(unc).p, instances.json     train 40 / val 8 / testA 6 / testB 6 refs
+        refcoco/refcoco+/refs(unc).p, instances.json    RefCOCO's objects and splits, other words
+        refcoco/refcocog/refs(umd).p, refs(google).p, instances.json
+                                                        umd: train 40 / val 8 / test 8 refs;
+                                                        google: the same refs, test -> val
+        variants/refcoco-hub/data/{train,validation,testA,testB}-00000-of-00001.parquet
+                                                        RefCOCO's refs as ``jxu124/refcoco`` rows
+        variants/refcoco-broken/refs(unc).p, instances.json   (bad_records only) a cut pickle
+        coco/train2014/COCO_train2014_{id:012d}.jpg     the images (about 10% PNG data)
+
+    As in the real files: refs are a pickled list of dicts (protocol 2, the key order of a real
+    ref); each sentence has ``raw`` (as typed: capitals, ``w`` for "with", double spaces),
+    ``sent`` (lower-cased, normalized) and ``tokens``; a ref's ``file_name`` names the ref
+    (``..._{k}.jpg``), not an image; ``instances.json`` has every object of every image of the
+    dataset, segmentations included; RefCOCO+ refers to RefCOCO's objects with the same splits and
+    no location words. About 10% of every evaluation split's refs are on an image that also has
+    train refs, so that leakage control has train refs to exclude. Image ids start at 900000000
+    and annotation ids at 950000000, far above the GuessWhat?! demo's (which start below 2,000 and
+    grow by at most 4,000 per image), so the two never name the same image.
+
+    Bad records (``bad_records=True``), planted after every good one (good refs, rows and images
+    are the same without them): appended to ``refcoco/refcoco/refs(unc).p`` (see
+    :func:`_plant_refs`); appended to the hub's train file, a row whose ``bbox`` is not its
+    annotation's and a row of another split; and the ``variants/refcoco-broken`` folder, whose
+    pickle is cut in half. The expected rejects name the recipe source ``refcoco``.
+    """
     rng = random.Random(f"{run.seed}:refcoco")
     ids = _RefIds(rng)
     refcoco, images, train_images = _dataset_refs(run, rng, ids, REFCOCO_REFS, scale, _unc_words, 3)

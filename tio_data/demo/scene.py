@@ -1,9 +1,7 @@
-"""Demo scenes: object categories, boxes, objects and image specs, and their rendering.
-
-An image is first an :class:`_ImageSpec` (where it lives, its size, its objects, with boxes kept
-in hundredths of a pixel); :func:`_render` then draws it from an RNG of its own, so pixels do not
-depend on the order in which images are generated. Also here: the id sequences handed out to
-objects and records, and how records are grouped onto images.
+"""Demo scenes: object categories, boxes, objects and image specs, and their rendering. An
+image is first an :class:`_ImageSpec` (boxes in hundredths of a pixel), drawn by
+:func:`_render` from an RNG of its own, so pixels do not depend on the order in which
+images are generated; also the id sequences and how records are grouped onto images.
 """
 
 from __future__ import annotations

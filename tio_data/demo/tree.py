@@ -36,7 +36,26 @@ def _write_guesswhat(
     """All GuessWhat?! files; returns good games per split.
 
     Bad records are planted last, after valid and test, so that every good record (and image)
-    is the same whether or not ``bad_records`` is set.
+    is the same whether or not ``bad_records`` is set. Written::
+
+        coco/train2014/COCO_train2014_{id:012d}.jpg
+        coco/val2014/COCO_val2014_{id:012d}.jpg    ~10% of the COCO files hold PNG data
+        guesswhat/guesswhat.{train,valid,test}.jsonl.gz          variant "image" (primary)
+        variants/guesswhat-picture/guesswhat.{train,valid,test}.jsonl.gz   variant "picture"
+        variants/guesswhat-hub/data/{train,validation,test}-00000-of-00001.parquet
+
+    Counts, multiplied by ``scale``: 120 / 24 / 24 games (train / valid / test) on COCO 2014
+    images, about 3 games per image, about 85% with status ``success``; about 10% of the
+    valid and test games are on a train2014 image that also has train games, so that
+    evaluation-image exclusion has something to exclude. Every variant holds the same games
+    as the primary tree (same ids, images, dialogs, boxes) in the same order:
+
+    - "image" (primary): one game per line, keys in the order of a real line
+      (``status, qas, questioner_id, timestamp, image, object_id, objects, id``), COCO xywh
+      pixels.
+    - "picture": ``dialogue_id``/``picture_id``/``picture``, ``qas`` as ``q``/``a``,
+      ``objects`` a dict keyed by the object id as a string, with ``iscrowd``.
+    - hub copy: one row per game, target box as pixel xyxy, raw parts as JSON strings.
     """
     rng = random.Random(f"{run.seed}:guesswhat")
     ids = _GuessWhatIds(rng)
@@ -69,7 +88,29 @@ def _write_guesswhat(
 def _write_invig(
     run: _Run, scale: int, bad_records: bool, rejects: list[dict[str, Any]]
 ) -> dict[str, int]:
-    """All InViG files; returns good records per split. Planting comes last, as for GuessWhat?!."""
+    """All InViG files; returns good records per split. Planting comes last, as for GuessWhat?!.
+    Written::
+
+        openimages/{train,validation,test}/{hex16}.jpg
+        invig/data/{train,validation,test}-00000-of-00001.parquet  hub schema 1 (primary)
+        variants/invig-hub-v2/data/{train,validation,test}-00000-of-00001.parquet
+        variants/invig-hub-v3/data/{train,validation,test}-00000-of-00001.parquet
+        variants/invig-raw/{train,valid,test}.jsonl
+
+    Counts, multiplied by ``scale``: 100 / 16 / 16 referred objects on OpenImages images, 1-2
+    per image, about 10% of the validation/test records on a train image. Every variant holds
+    the same records as the primary tree, in the same order; images are written once:
+
+    - hub schema 1 (primary, what TiO trained on): one row per referred object, pixel xyxy,
+      ``dialog`` pairs whose first pair is ``["", request]``; about 15% of the dialogs end on
+      a robot statement rather than a question (TiO's renderer drops that turn).
+    - hub schema 2: dialog, box and the image file embedded (HF ``Image`` struct).
+    - hub schema 3: one row per image, ``ref_list`` with boxes normalized to [0, 1].
+    - raw release: jsonl with ``ref_exp``/``questions``/``answers``; valid/test add candidates.
+
+    The hub parquet files carry the ``huggingface`` schema metadata, so ``datasets`` decodes
+    ``image`` columns as images, as it does for the real files.
+    """
     rng = random.Random(f"{run.seed}:invig")
     state = _InvigState(run, rng)
     pool: list[_ImageSpec] = []

@@ -1,40 +1,5 @@
-"""VisDial v1.0 dialogs in the official layout: one JSON document per split.
-
-Written under the tree's root::
-
-    visdial/visdial_1.0_{train,val,test}.json
-    visdial/images/VisualDialog_{val,test}2018/VisualDialog_{val,test}2018_{id:012d}.jpg
-    coco/{train2014,val2014}/COCO_{folder}_{id:012d}.jpg    the train dialogs' images
-    variants/visdial-truncated/visdial_1.0_train.json      only with bad_records
-    variants/visdial-truncated/EXPECTED_REJECTS.jsonl       its rejects (its own recipe source)
-
-What the files share with the real ones: the top-level ``split`` is ``train`` / ``val2018``
-/ ``test2018``; ``questions`` and ``answers`` are lists of strings (lower case, no ``?``, no
-final period, some questions with a trailing space, some texts with ``’``, written as JSON
-``\\u2019`` escapes as the real files are) that rounds index; train and val rounds have 100
-``answer_options`` with ``answer_options[gt_index] == answer``; test dialogs have 1 to 10
-rounds, the last one with ``question`` and ``answer_options`` only. Key orders differ between
-the files as between published copies: train has ``questions, answers, dialogs``, val has
-``dialogs`` first and ``split`` last (as the real val file), test starts with ``split``.
-The lists are per file (the real files all carry the same full lists), with unused answers
-so that every round has 100 distinct options.
-
-Images: every dialog is on its own image, drawn like every demo image (objects as filled
-rectangles, :mod:`tio_data.demo.scene`); questions and the caption talk about those
-objects. Train images are COCO 2014 ids from :data:`VISDIAL_TRAIN_ID_BASE` (2e11) up, far
-from the other demos' COCO ids: GuessWhat?! starts below 2,000 and grows by at most 4,000 per
-image, LLaVA starts at 1e11 and grows by at most 400 per image. They are in
-``train2014/`` or, for about 30%, ``val2014/`` (VisDial 1.0 train covers both); about 10%
-hold PNG data under the ``.jpg`` name, as in COCO. Val and test images are VisDial's own
-(``visdial.{id}``), one id sequence for both.
-
-Bad records (``bad_records=True``), after every good dialog of their file: in train a
-question index out of range (``record_invalid``), a dialog whose image does not exist
-(``image_missing``) and one with no rounds (``dialog_empty``); in val a round whose
-``answer_options[gt_index]`` is not its answer (``answer_inconsistent``, on an image of its
-own); in test a round before the last without an answer (``record_invalid``). And a separate
-variant, the good train document cut in the middle of a dialog: every dialog before the cut
-is ``file_unreadable`` (its lists cannot be shown complete) and so is the cut one.
+"""VisDial v1.0 dialogs in the official layout: one JSON document per split, with the key
+orders, shared question and answer lists and unanswered last test rounds of the real files.
 """
 
 from __future__ import annotations
@@ -334,7 +299,44 @@ def write_visdial(
     """Every VisDial file; returns the good dialogs per ``visdial/{train,val,test}``.
 
     The good dialogs and their images come first, for every split, then the planted ones
-    (their rejects appended to ``rejects``), so good records are the same either way."""
+    (their rejects appended to ``rejects``), so good records are the same either way.
+
+    Written under the tree's root::
+
+        visdial/visdial_1.0_{train,val,test}.json
+        visdial/images/VisualDialog_{val,test}2018/VisualDialog_{val,test}2018_{id:012d}.jpg
+        coco/{train2014,val2014}/COCO_{folder}_{id:012d}.jpg    the train dialogs' images
+        variants/visdial-truncated/visdial_1.0_train.json      only with bad_records
+        variants/visdial-truncated/EXPECTED_REJECTS.jsonl       its rejects (its own recipe source)
+
+    What the files share with the real ones: the top-level ``split`` is ``train`` / ``val2018``
+    / ``test2018``; ``questions`` and ``answers`` are lists of strings (lower case, no ``?``, no
+    final period, some questions with a trailing space, some texts with ``’``, written as JSON
+    ``\\u2019`` escapes as the real files are) that rounds index; train and val rounds have 100
+    ``answer_options`` with ``answer_options[gt_index] == answer``; test dialogs have 1 to 10
+    rounds, the last one with ``question`` and ``answer_options`` only. Key orders differ between
+    the files as between published copies: train has ``questions, answers, dialogs``, val has
+    ``dialogs`` first and ``split`` last (as the real val file), test starts with ``split``.
+    The lists are per file (the real files all carry the same full lists), with unused answers
+    so that every round has 100 distinct options.
+
+    Images: every dialog is on its own image, drawn like every demo image (objects as filled
+    rectangles, :mod:`tio_data.demo.scene`); questions and the caption talk about those
+    objects. Train images are COCO 2014 ids from :data:`VISDIAL_TRAIN_ID_BASE` (2e11) up, far
+    from the other demos' COCO ids: GuessWhat?! starts below 2,000 and grows by at most 4,000 per
+    image, LLaVA starts at 1e11 and grows by at most 400 per image. They are in
+    ``train2014/`` or, for about 30%, ``val2014/`` (VisDial 1.0 train covers both); about 10%
+    hold PNG data under the ``.jpg`` name, as in COCO. Val and test images are VisDial's own
+    (``visdial.{id}``), one id sequence for both.
+
+    Bad records (``bad_records=True``), after every good dialog of their file: in train a
+    question index out of range (``record_invalid``), a dialog whose image does not exist
+    (``image_missing``) and one with no rounds (``dialog_empty``); in val a round whose
+    ``answer_options[gt_index]`` is not its answer (``answer_inconsistent``, on an image of its
+    own); in test a round before the last without an answer (``record_invalid``). And a separate
+    variant, the good train document cut in the middle of a dialog: every dialog before the cut
+    is ``file_unreadable`` (its lists cannot be shown complete) and so is the cut one.
+    """
     rng = random.Random(f"{run.seed}:visdial")
     state = _VisDialState(
         run,

@@ -1,10 +1,7 @@
-"""Output helpers: counted, deterministic writers.
-
-:class:`_Run` counts every file and image written under the output root and draws image sizes
-and pixels in the run's style (:class:`tio_data.demo.photos.DemoImages`); the gzip, jsonl and
-parquet writers stream their records and give the same bytes on every run (gzip headers with
-mtime 0 and no file name); hub parquet schemas carry the ``huggingface`` metadata of the real
-files.
+"""Output helpers: counted, deterministic writers. :class:`_Run` counts every file and image
+written and draws images in the run's style; the gzip, jsonl and parquet writers stream
+their records and give the same bytes on every run (gzip mtime 0, no file name), and hub
+parquet schemas carry the ``huggingface`` metadata of the real files.
 """
 
 from __future__ import annotations
