@@ -27,10 +27,9 @@ from tio_data.adapters.openimages import (
 )
 from tio_data.config.recipe import SourceSpec
 from tio_data.core.boxes import orient_box
+from tio_data.core.openimages_classes import tio_names
 from tio_data.core.schema import Detection, ImageRef, ObjectAnn, Provenance, Reject
 from tio_data.demo.openimages import (
-    EXTRA_CLASSES,
-    LABELS,
     OPENIMAGES_IMAGES,
     write_openimages,
 )
@@ -316,7 +315,9 @@ def test_existence_draw_and_expand() -> None:
     assert draws[:2] == [Draw(0, choice=(0,)), Draw(0, choice=(1,))]
     negatives = [EXISTENCE.render(CUPS, d, VOCAB).src_text for d in draws[2:]]
     # as many negatives as categories, naming distinct absent categories
-    assert sorted(negatives) == [EMPTY_SRC.format(f"is there a {c}?") for c in ("apple", "dog")]
+    assert sorted(negatives) == sorted(
+        EMPTY_SRC.format(f"is there {c}?") for c in ("an apple", "a dog")
+    )
     assert len({d.key_suffix() for d in draws}) == len(draws)
 
 
@@ -514,9 +515,17 @@ def test_demo_variants_give_the_same_records(demo, clean_demo: Path) -> None:
     for variant in ("variants/openimages-v7", "variants/openimages-v5"):
         adapter = make_adapter(clean_demo, path=variant)
         assert identity(read_all(adapter, clean_demo)[0]) == base
-    v6, v7 = make_adapter(clean_demo), make_adapter(clean_demo, path="variants/openimages-v7")
+    v7_path = "variants/openimages-v7"
+    v6 = make_adapter(clean_demo, absent_categories="class_list")
+    v7 = make_adapter(clean_demo, path=v7_path, absent_categories="class_list")
     assert "Ball" in v6.vocabulary() and "Ball (Object)" in v7.vocabulary()
-    assert len(v6.vocabulary()) == len(LABELS) + len(EXTRA_CLASSES)
+    assert len(v6.vocabulary()) == len(v7.vocabulary()) == 601
+    assert v6.category_aliases() == v7.category_aliases() == {}
+    # TiO's names (the default) whatever the list; V7's Ball (Object) is TiO's Ball
+    tio = make_adapter(clean_demo, path=v7_path)
+    assert tio.vocabulary() == make_adapter(clean_demo).vocabulary() == tio_names()
+    assert tio.category_aliases() == {"Ball (Object)": "Ball"}
+    assert make_adapter(clean_demo).category_aliases() == {}
     assert {f.rel for f in make_adapter(clean_demo, path="variants/openimages-v5").discover()} >= {
         "variants/openimages-v5/train-annotations-bbox.csv"
     }

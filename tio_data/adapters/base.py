@@ -19,7 +19,7 @@ import json
 import os
 from abc import ABC, abstractmethod
 from collections import Counter
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property, partial
 from pathlib import Path
@@ -302,6 +302,11 @@ class Adapter(ABC):
         """The category names a task may draw absent categories from (OpenImages'
         boxable classes), or None when the source has none."""
         return None
+
+    def category_aliases(self) -> Mapping[str, str]:
+        """The source's category names whose class the vocabulary names otherwise
+        (record category -> vocabulary name); empty when the two agree."""
+        return {}
 
     def side_files(self, f: InputFile) -> tuple[Path, ...]:
         """The files besides ``f.path`` that reading ``f`` opens (RefCOCO's

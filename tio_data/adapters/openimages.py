@@ -69,7 +69,15 @@ Options: ``image_ids`` (a JSON list or a text file of ImageIDs, bare or ``openim
 prefixed, relative to --sources: only those images are read, in every split; ids of other
 image sources, as in TiO's ``test_images.json``, are ignored), ``bucket_mib`` (CSV bytes per
 scan task), ``drop_boxes_with`` (flag columns whose value ``1`` drops a box, e.g.
-``[IsGroupOf]``; default none: TiO's renderer counted every box).
+``[IsGroupOf]``; default none: TiO's renderer counted every box), ``absent_categories``
+(where ``openimages_detection``'s absent style and ``openimages_existence``'s negatives take
+their category from: ``tio``, the default, TiO's fixed list of the 601 boxable display names,
+``known_cates`` in TiO's ``prompt.py``, so that every sample is one TiO's code can produce;
+``class_list``: the source's class list, as before; either minus the image's categories).
+
+A class list whose DisplayName is a label id (``/m/04dr76w``, e.g. a list of label ids
+twice) is a set-up error naming the file and row: its names would be prompts such as
+"how many or m or 04dr76w are there?".
 """
 
 from __future__ import annotations
@@ -109,6 +117,7 @@ from tio_data.core.boxes import (
     validate_pixel_box,
 )
 from tio_data.core.image_ids import ImageIdError, global_image_id
+from tio_data.core.openimages_classes import tio_classes, tio_names
 from tio_data.core.paper import PaperRow
 from tio_data.core.schema import Detection, ObjectAnn, Provenance, Reject
 from tio_data.core.text import TextError, clean_text, safe_detail
@@ -130,6 +139,7 @@ CLASS_LISTS: dict[str, str] = {  # file name -> release
 COORDINATES = ("XMin", "XMax", "YMin", "YMax")  # the CSV's order
 REQUIRED_COLUMNS = ("ImageID", "LabelName", *COORDINATES)
 FLAG_COLUMNS = ("IsOccluded", "IsTruncated", "IsGroupOf", "IsDepiction", "IsInside")
+ABSENT_CATEGORIES = ("tio", "class_list")  # option absent_categories: where absents come from
 
 _MIB = 1 << 20
 _MAX_CLASS_LIST_BYTES = 16 * _MIB  # the real list is 20 KB
@@ -201,6 +211,12 @@ def read_class_list(path: Path, release: str) -> ClassList:
             names[label] = clean_text(row[1].strip(), field="category", counters=counters)
         except TextError as exc:
             raise OpenImagesSetupError(f"class list {path}: row {i}: {exc}") from None
+        if names[label] == label or _LABEL_RE.match(names[label]):
+            raise OpenImagesSetupError(
+                f"class list {path}: row {i}: its DisplayName is a label id, not a name (the "
+                "list gives no display names; a prompt would say 'or m or ...'): use the "
+                "boxable class list whose second column is the name"
+            )
         rows[label] = i
     if not names:
         raise OpenImagesSetupError(f"class list {path}: no classes")
@@ -461,7 +477,12 @@ class OpenImagesAdapter(Adapter):
 
     @classmethod
     def option_defaults(cls) -> dict[str, Any]:
-        return {"image_ids": None, "bucket_mib": 128, "drop_boxes_with": []}
+        return {
+            "image_ids": None,
+            "bucket_mib": 128,
+            "drop_boxes_with": [],
+            "absent_categories": "tio",
+        }
 
     def __init__(self, source: str, spec: SourceSpec, sources_root: Path) -> None:
         super().__init__(source, spec, sources_root)
@@ -481,6 +502,12 @@ class OpenImagesAdapter(Adapter):
             raise OpenImagesSetupError(
                 f"source {self.source!r}: drop_boxes_with must be a list of {FLAG_COLUMNS}, "
                 f"got {flags!r}"
+            )
+        absent = self.options["absent_categories"]
+        if absent not in ABSENT_CATEGORIES:
+            raise OpenImagesSetupError(
+                f"source {self.source!r}: absent_categories must be one of "
+                f"{', '.join(ABSENT_CATEGORIES)}, got {absent!r}"
             )
         ids = self.options["image_ids"]
         if ids is not None and not isinstance(ids, str):
@@ -510,7 +537,24 @@ class OpenImagesAdapter(Adapter):
         return self._classes
 
     def vocabulary(self) -> tuple[str, ...]:
-        return self.class_list().vocabulary()
+        """The absent categories' names: TiO's 601 (``absent_categories: tio``) or the
+        class list's (``class_list``)."""
+        if self.options["absent_categories"] == "class_list":
+            return self.class_list().vocabulary()
+        return tio_names()
+
+    def category_aliases(self) -> dict[str, str]:
+        """With TiO's names: a class-list name -> TiO's name of the same label, where they
+        differ (a V7 list's disambiguated names), so that the image's own class is never
+        drawn as absent under TiO's name."""
+        if self.options["absent_categories"] == "class_list":
+            return {}
+        tio = tio_classes()
+        return {
+            name: tio[label]
+            for label, name in self.class_list().names.items()
+            if label in tio and tio[label] != name
+        }
 
     def side_files(self, f: InputFile) -> tuple[Path, ...]:
         """Every box file is read with the class list, and the ``image_ids`` list if set."""

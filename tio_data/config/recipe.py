@@ -274,9 +274,10 @@ class ImagesSpec(FrozenModel):
 class ExistenceSpec(FrozenModel):
     """The wording of the synthesized existence question (``openimages_existence``): the
     released prompts do not contain it, so it is the recipe's, not code's. Each text may
-    use ``{category}`` (the category asked about) and nothing else."""
+    use ``{category}`` (the category asked about) and ``{article}`` ("a" or "an", as the
+    category's name takes it: "is there an apple?") and nothing else."""
 
-    question: str = Field(default="is there a {category}?", min_length=1)
+    question: str = Field(default="is there {article} {category}?", min_length=1)
     # not "yes"/"no": YAML reads those keys as booleans
     answer_yes: str = Field(default="yes.", min_length=1, description="the category is there")
     answer_no: str = Field(default="no.", min_length=1, description="it is not")
@@ -293,9 +294,10 @@ class ExistenceSpec(FrozenModel):
                 fields = {f for _, f, _, _ in string.Formatter().parse(text) if f is not None}
             except ValueError as exc:
                 raise ValueError(f"existence.{name}: {exc}") from None
-            if not fields <= {"category"}:
+            if not fields <= {"category", "article"}:
                 raise ValueError(
-                    f"existence.{name} may only use {{category}}, found {sorted(fields)}"
+                    f"existence.{name} may only use {{category}} and {{article}}, found "
+                    f"{sorted(fields)}"
                 )
         return self
 

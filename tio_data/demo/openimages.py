@@ -5,11 +5,12 @@ Layout written (``run.root`` relative)::
     openimages/oidv6-train-annotations-bbox.csv    the boxes (V6 names), not sorted by ImageID
     openimages/validation-annotations-bbox.csv
     openimages/test-annotations-bbox.csv
-    openimages/class-descriptions-boxable.csv      V6 class list: no header, label-id order
+    openimages/class-descriptions-boxable.csv      V6 class list: the official one (601
+                                                   classes, no header, CRLF), byte for byte
     openimages/{train,validation,test}/{ImageID}.jpg
     variants/openimages-v7/                        the same boxes; oidv7-class-descriptions-
-                                                   boxable.csv (header, sorted by name,
-                                                   disambiguated names such as Ball (Object))
+                                                   boxable.csv (header, sorted by name, a
+                                                   disambiguated name: Ball (Object))
     variants/openimages-v5/                        the same boxes, the train file under its
                                                    V4/V5 name train-annotations-bbox.csv
 
@@ -42,6 +43,7 @@ import random
 from collections.abc import Iterator
 from typing import Any
 
+from tio_data.core.openimages_classes import tio_classes
 from tio_data.demo.bad_records import _reject
 from tio_data.demo.scene import CATEGORIES, _Box, _ImageSpec, _Obj, _random_box
 from tio_data.demo.writers import _Run, demo_writer
@@ -72,7 +74,8 @@ _TREES = {  # folder -> (box file names, class list)
     "variants/openimages-v5": ("v5", "v6"),
 }
 
-# Label ids of the demo categories (the scene's OpenImages display names).
+# Label ids of the demo categories (the scene's OpenImages display names), as in the official
+# boxable class list (tests/test_openimages_tio_names.py checks them).
 LABELS: dict[str, str] = {
     "Person": "/m/01g317",
     "Bicycle": "/m/0199g",
@@ -89,35 +92,35 @@ LABELS: dict[str, str] = {
     "Book": "/m/0bt_c3",
     "Teddy bear": "/m/0kmg4",
 }
-# Boxable classes no demo box uses (absent categories to draw), as (label, V6 name, V7 name):
-# V7 disambiguates some names.
-EXTRA_CLASSES: tuple[tuple[str, str, str], ...] = (
-    ("/m/014j1m", "Apple", "Apple"),
-    ("/m/018xm", "Ball", "Ball (Object)"),
-    ("/m/013y1f", "Organ (Musical Instrument)", "Organ (Musical Instrument)"),
-    ("/m/01599", "Beer", "Beer"),
-    ("/m/01b9xk", "Hot dog", "Hot dog"),
-    ("/m/0cmx8", "Drill (Tool)", "Drill (Tool)"),
-    ("/m/0jwn_", "Jaguar", "Jaguar (Animal)"),
-)
+# The V7 variant's names where they differ from the official V5/V6 list: V7 words some
+# classes apart (the issue tracker cites Ball (Object)); the other 600 names are the V5 ones
+# (the demo has no copy of the real V7 file to take more from).
+V7_NAMES: dict[str, str] = {"/m/018xm": "Ball (Object)"}
 UNKNOWN_LABEL = "/m/0zzzzz9"  # in no class list
 _SOURCES = ("xclick", "freeform", "activemil")
 _TINY = (1.9e-05, 4.9e-05, 5.600000000000001e-05, 1.4000000000000001e-05)  # real values
 
 
 def class_list_rows(release: str) -> list[tuple[str, str]]:
-    """(LabelName, DisplayName) of the demo class list, in the release's order."""
-    rows = [(label, name) for name, label in LABELS.items()]
-    rows += [(label, v7 if release == "v7" else v6) for label, v6, v7 in EXTRA_CLASSES]
+    """(LabelName, DisplayName) of the demo class list, in the release's order: the 601
+    boxable classes of the official list (TiO's names), V7's sorted by name."""
+    rows = list(tio_classes().items())
     if release == "v7":
-        return sorted(rows, key=lambda r: r[1])
-    return sorted(rows)
+        return sorted(((label, V7_NAMES.get(label, name)) for label, name in rows), key=_name)
+    return rows
 
 
-def _class_list_text(release: str) -> str:
-    lines = ["LabelName,DisplayName"] if release == "v7" else []
-    lines += [f"{label},{name}" for label, name in class_list_rows(release)]
-    return "\n".join(lines) + "\n"
+def _name(row: tuple[str, str]) -> str:
+    return row[1]
+
+
+def _class_list_bytes(release: str) -> bytes:
+    """The class list file: V6 as the official file is written (no header, CRLF line ends,
+    the last line LF: the same 12,011 bytes), V7 with its header and LF line ends."""
+    lines = [f"{label},{name}" for label, name in class_list_rows(release)]
+    if release == "v7":
+        return ("\n".join(["LabelName,DisplayName", *lines]) + "\n").encode()
+    return ("\r\n".join(lines) + "\n").encode()
 
 
 def _coordinate(rng: random.Random, v: float) -> str:
@@ -235,9 +238,7 @@ def write_openimages(
         for split in SPLITS:
             text = "\n".join([HEADER, *lines[split]]) + "\n"
             run.path(f"{folder}/{_BOX_FILE[names][split]}").write_text(text, encoding="utf-8")
-        run.path(f"{folder}/{_CLASS_LIST_FILE[release]}").write_text(
-            _class_list_text(release), encoding="utf-8"
-        )
+        run.path(f"{folder}/{_CLASS_LIST_FILE[release]}").write_bytes(_class_list_bytes(release))
     if bad_records:
         rel = f"{IMAGE_DIR}/{_BOX_FILE['v6']['train']}"
         first_line = 2 + len(lines["train"])  # line 1 is the header

@@ -111,6 +111,16 @@ class BuildContext:
                 out[source] = vocabulary
         return out
 
+    def category_aliases(self) -> dict[str, dict[str, str]]:
+        """Per source, its categories' names in its vocabulary where they differ (see
+        :class:`~tio_data.prompts.base.RenderOptions`); sources without any are left out."""
+        out = {}
+        for source in sorted(self.recipe.sources):
+            aliases = self.adapter(source).category_aliases()
+            if aliases:
+                out[source] = dict(aliases)
+        return out
+
     def fingerprint(self) -> dict[str, str]:
         """What an output folder must match to be resumed or reused (also in the manifest)."""
         ids = "\n".join(self.user_exclude_ids).encode()

@@ -190,6 +190,7 @@ def _render(
     options = RenderOptions(
         stop_form=recipe.stop_question,
         vocabularies=ctx.vocabularies(),
+        category_aliases=ctx.category_aliases(),
         extra={"existence": recipe.existence.templates()},
     )
     scanned = ScannedRecords(ctx)

@@ -66,10 +66,15 @@ class Draw:
 @dataclass(frozen=True)
 class RenderOptions:
     """Recipe options a renderer reads: the stop-question form, and per source the
-    vocabulary a task may draw absent categories from (OpenImages' boxable classes)."""
+    vocabulary a task may draw absent categories from (for OpenImages, TiO's 601 boxable
+    names by default) and the aliases of the source's categories in that vocabulary (a
+    record category -> the vocabulary's name of the same class, where they differ: V7's
+    ``Ball (Object)`` is TiO's ``Ball``), so that an absent category is never the image's
+    own class under another name."""
 
     stop_form: StopForm = "released"
     vocabularies: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
+    category_aliases: Mapping[str, Mapping[str, str]] = field(default_factory=dict)
     extra: Mapping[str, Any] = field(default_factory=dict)
 
 

@@ -6,8 +6,12 @@ its boxes as location tokens, sorted by TiO's key ``x1 * 100 + y1`` on normalize
 coordinates (TiO's last OpenImages code sorts the normalized boxes of its records; ties keep
 the record's order).
 
-Absent categories come from the source's vocabulary (the boxable display names,
-``RenderOptions.vocabularies[source]``), which only ``render`` receives: a draw cannot name
+Absent categories come from the source's vocabulary (``RenderOptions.vocabularies[source]``:
+for OpenImages TiO's fixed list of the 601 boxable display names, ``known_cates`` in TiO's
+``prompt.py``, by default; the source's class list with the adapter's ``absent_categories:
+class_list``) minus the image's categories, under their own names and their names in the
+vocabulary (``RenderOptions.category_aliases``), rendered like every category (``/`` becomes
+`` or ``, lower-cased at the end). Only ``render`` receives the vocabulary: a draw cannot name
 one by its index. A draw therefore carries a 32-bit *ticket* ``t``, and the absent category
 is ``absent[t * len(absent) >> 32]`` of the vocabulary minus the record's categories, in
 vocabulary order: uniform up to ``len(absent) / 2**32`` (about 1e-7), fixed by the draw, and
@@ -46,9 +50,12 @@ record whose enumeration would exceed :data:`MAX_EXPANDED_INTS`.
 
 The existence question (spec §4, "Existence question"): its wording is the recipe's
 (``RenderOptions.extra["existence"]``, fields ``question``, ``yes``, ``no``, each may use
-``{category}``; the recipe's ``existence`` section, checked when the recipe loads);
-:data:`EXISTENCE_DEFAULTS` (the recipe's defaults too: the paper's
-``Is there a [OBJ]?``, lower-cased like every TiO text). The question is the instruction and
+``{category}`` and ``{article}``, "a" or "an" for the category's name
+(:func:`~tio_data.prompts.articles.indefinite_article`); the recipe's ``existence`` section,
+checked when the recipe loads); :data:`EXISTENCE_DEFAULTS` (the recipe's defaults too: the
+paper's ``Is there a [OBJ]?`` with the article the name takes, lower-cased like every TiO
+text: "is there an apple?"). TiO's code has no existence question (none of its
+repository's commits has one), so the wording is English, not a string of TiO's. The question is the instruction and
 the context is empty, as in TiO's detection tasks.
 """
 
@@ -63,6 +70,7 @@ from typing import Any
 
 from tio_data.core.boxes import box_to_tokens, pixel_to_normalized, region_text
 from tio_data.core.schema import Detection
+from tio_data.prompts.articles import indefinite_article
 from tio_data.prompts.base import (
     Draw,
     Rendering,
@@ -75,10 +83,11 @@ from tio_data.prompts.core import RenderError, make_text_pair
 
 TICKETS = 1 << 32  # a draw's absent-category ticket is in 0 .. TICKETS - 1
 EXISTENCE_DEFAULTS: Mapping[str, str] = {
-    "question": "is there a {category}?",
+    "question": "is there {article} {category}?",
     "yes": "yes.",
     "no": "no.",
 }
+TEMPLATE_FIELDS = frozenset({"category", "article"})  # "article": "a" or "an" (articles.py)
 
 
 @dataclass(frozen=True)
@@ -164,7 +173,8 @@ def absent_category(
             "vocabulary_missing",
             f"no category vocabulary for source {record.source!r} (its adapter has none)",
         )
-    present = set(view.categories)
+    aliases = options.category_aliases.get(record.source, {})
+    present = set(view.categories) | {aliases[c] for c in view.categories if c in aliases}
     absent = [name for name in vocabulary if name not in present]
     if not absent:
         raise RenderError("no_absent_category", "every vocabulary category is in the image")
@@ -307,7 +317,7 @@ class OpenImagesDetection(TaskRenderer):
 
 def existence_templates(options: RenderOptions) -> dict[str, str]:
     """The recipe's existence wording (``extra["existence"]``) over the defaults; every
-    field a string whose only format field is ``{category}``."""
+    field a string whose only format fields are ``{category}`` and ``{article}``."""
     given: Any = options.extra.get("existence") or {}
     if not isinstance(given, Mapping):
         raise RenderError("template_invalid", "extra.existence must be a mapping")
@@ -324,17 +334,18 @@ def existence_templates(options: RenderOptions) -> dict[str, str]:
             fields = {f for _, f, _, _ in string.Formatter().parse(text) if f is not None}
         except ValueError as exc:
             raise RenderError("template_invalid", f"extra.existence.{key}: {exc}") from None
-        if not fields <= {"category"}:
+        if not fields <= TEMPLATE_FIELDS:
             raise RenderError(
                 "template_invalid",
-                f"extra.existence.{key} may only use {{category}}, found {sorted(fields)}",
+                f"extra.existence.{key} may only use {{category}} and {{article}}, found "
+                f"{sorted(fields)}",
             )
     return templates
 
 
 @register_task
 class OpenImagesExistence(TaskRenderer):
-    """Is there a {category}? A category of the image (yes) or an absent boxable one (no)."""
+    """Is there an {category}? A category of the image (yes) or an absent boxable one (no)."""
 
     name = "openimages_existence"
     kind = "detection"
@@ -368,5 +379,6 @@ class OpenImagesExistence(TaskRenderer):
             category = absent_category(record, view, draw.choice[0], options)
             answer = templates["no"]
         name = spoken(category)
-        question = templates["question"].format(category=name)
-        return _one_turn(self, draw, question, answer.format(category=name))
+        fields = {"category": name, "article": indefinite_article(name)}
+        question = templates["question"].format(**fields)
+        return _one_turn(self, draw, question, answer.format(**fields))
