@@ -319,11 +319,14 @@ def test_a_utf8_bom_on_the_box_csvs_and_the_class_list_is_accepted(
 @pytest.mark.parametrize(
     ("edit", "expected"),
     [
-        (lambda b: b.replace(b"Apple", b"Ap\0ple"), "row 2 holds NUL bytes"),
-        (lambda b: b + b.splitlines(keepends=True)[0], "row 22 repeats '/m/013y1f'"),
-        (lambda b: b.replace(b",Apple", b","), "row 2 has an empty DisplayName"),
-        (lambda b: b.replace(b",Apple", b",Apple,x"), "row 2 has 3 fields"),
-        (lambda b: b + b"\0" * 100, "row 22 holds NUL bytes"),
+        # the demo's list is the official one: Apple is row 14 of 601, Tortoise row 1
+        (lambda b: b.replace(b"Apple", b"Ap\0ple"), "row 14 holds NUL bytes"),
+        (lambda b: b + b.splitlines(keepends=True)[0], "row 602 repeats '/m/011k07'"),
+        (lambda b: b.replace(b",Apple", b","), "row 14 has an empty DisplayName"),
+        (lambda b: b.replace(b",Apple", b",Apple,x"), "row 14 has 3 fields"),
+        (lambda b: b + b"\0" * 100, "row 602 holds NUL bytes"),
+        # display names missing: the label ids twice (a prompt would say "or m or 014j1m")
+        (lambda b: b.replace(b",Apple", b",/m/014j1m"), "row 14: its DisplayName is a label id"),
     ],
 )
 def test_a_bad_class_list_is_one_error_naming_the_row(

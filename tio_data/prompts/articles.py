@@ -28,7 +28,7 @@ _AN_BEFORE_CONSONANT = ("hour", "honest", "honor", "honour", "heir")
 
 
 def indefinite_article(name: str) -> str:
-    """"a" or "an" for ``name`` (its first word decides; case does not matter)."""
+    """The article of ``name``, "a" or "an" (its first word decides, whatever its case)."""
     word = name.strip().lower()
     if not word or not word[0].isalpha():
         return "a"

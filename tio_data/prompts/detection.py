@@ -55,8 +55,8 @@ The existence question (spec §4, "Existence question"): its wording is the reci
 checked when the recipe loads); :data:`EXISTENCE_DEFAULTS` (the recipe's defaults too: the
 paper's ``Is there a [OBJ]?`` with the article the name takes, lower-cased like every TiO
 text: "is there an apple?"). TiO's code has no existence question (none of its
-repository's commits has one), so the wording is English, not a string of TiO's. The question is the instruction and
-the context is empty, as in TiO's detection tasks.
+repository's commits has one), so the wording is English, not a string of TiO's. The
+question is the instruction and the context is empty, as in TiO's detection tasks.
 """
 
 from __future__ import annotations

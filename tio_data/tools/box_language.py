@@ -59,7 +59,6 @@ from typing import Any, BinaryIO
 
 import pyarrow as pa
 import pyarrow.parquet as pq
-from tqdm import tqdm
 
 from tio_data import __version__
 from tio_data.core.boxes import (
@@ -71,6 +70,7 @@ from tio_data.core.boxes import (
 )
 from tio_data.errors import TioDataError
 from tio_data.io.files import dumps, read_json, sha256_file, tmp_path, write_json
+from tio_data.io.progress import ProgressBar, progress_bar
 from tio_data.io.readers import parquet_file
 from tio_data.io.shard_writer import ShardWriter
 from tio_data.outputs.build_folder import (
@@ -271,7 +271,7 @@ def _export_shard(
     *,
     grouped: bool,
     tally: _BoxTally,
-    bar: tqdm,
+    bar: ProgressBar,
 ) -> _ShardResult:
     """Read one source shard (checking it is the bytes its manifest says) and write its
     rewritten copy, same keys, same image bytes, under ``stage``."""
@@ -526,8 +526,8 @@ def _write_export(
     tally = _BoxTally()
     infos: list[ShardInfo] = []
     written: list[str] = []
-    with tqdm(
-        total=source["samples"], desc=f"export {fmt.name}", unit="samples", disable=not progress
+    with progress_bar(
+        total=source["samples"], desc=f"export {fmt.name}", unit="samples", enabled=progress
     ) as bar:
         for entry in source["shards"]:
             result = _export_shard(out, entry, stage, fmt, grouped=grouped, tally=tally, bar=bar)

@@ -58,12 +58,12 @@ from pathlib import Path
 from typing import Any
 
 from pydantic import ValidationError
-from tqdm import tqdm
 
 from tio_data.core.boxes import pixel_to_normalized
 from tio_data.core.schema import Sample
 from tio_data.errors import TioDataError
 from tio_data.io.files import dumps, sha256_file, tmp_path, writer_tag
+from tio_data.io.progress import progress_bar
 from tio_data.outputs.build_folder import BuildFolderError, load_build_manifest, open_build_file
 from tio_data.outputs.manifest import Manifest
 from tio_data.outputs.names import MANIFEST
@@ -223,7 +223,7 @@ def read_build(
     ``spill``. Each shard must be on disk and hold the samples of the split the manifest
     says."""
     found = _Read({}, spill, 0, Counter(), 0, 0)
-    bar = tqdm(total=manifest.samples, desc="read shards", unit="sample", disable=not progress)
+    bar = progress_bar(total=manifest.samples, desc="read shards", unit="sample", enabled=progress)
     with bar, ExitStack() as files:
         spill_files: dict[str, Any] = {}
         for entry in manifest.shards:

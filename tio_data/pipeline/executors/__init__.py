@@ -17,8 +17,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
 
-from tqdm import tqdm
-
+from tio_data.io.progress import progress_bar
 from tio_data.pipeline.executors.local import local_session, release_memory, run_local
 from tio_data.pipeline.executors.spec import Advance, ExecutorSpec, TaskFn
 
@@ -54,10 +53,11 @@ def run_tasks(
     """Run ``fn(ctx, i)`` for ``i in range(n_tasks)``; returns the sum of what they return
     (records or samples), shown with its rate on the progress bar. A task's exception is
     raised here as the task raised it (type, message, errno and filename), whatever the
-    executor, after the tasks still running have stopped."""
+    executor, after the tasks still running have stopped. The progress is a bar on a
+    terminal, a line every few seconds and at the end in a log (:mod:`tio_data.io.progress`)."""
     total = 0
     start = time.monotonic()
-    bar = tqdm(total=n_tasks, desc=desc, unit="task", disable=not progress, leave=True)
+    bar = progress_bar(total=n_tasks, desc=desc, unit="task", enabled=progress)
 
     def advance(done: int) -> None:
         nonlocal total
