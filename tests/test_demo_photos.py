@@ -31,8 +31,11 @@ COCO_SIZES = {(640, 480), (480, 640), (640, 427)}
 # sha256 over the sorted (path, sha256 of content) pairs of the default scale-1 trees, computed
 # before the photo option was added. Pillow's JPEG encoder and pyarrow's parquet writer decide
 # these bytes: after upgrading either, check the tree is otherwise unchanged and update on purpose.
-DEFAULT_TREE_SHA256 = "80bcce6a03975dc71105e2569d79c1964b1d0f64e65e1879d1ab74c1828af2a0"
-BAD_RECORDS_TREE_SHA256 = "6160d59b0f500eaa6ddb928df0825e4c093978ae95aac5e1cbb91fd5811827b9"
+# Issue 15 changed the three OpenImages class lists only (the official 601-class list instead of
+# 21 classes, two with wrong names; every other file identical): 80bcce6a... and 6160d59b...
+# before.
+DEFAULT_TREE_SHA256 = "fe253df8ee6d1b83a0bad3efaf7d24b4fc66d79fb3a76b8ff8b6ae77f0c9c020"
+BAD_RECORDS_TREE_SHA256 = "dfdd6c916d0bd256b2b015cb669529628b8371e81b07154ee1c4fa04067fd367"
 
 
 def tree_sha256(root: Path) -> str:
