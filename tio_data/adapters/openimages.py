@@ -164,8 +164,9 @@ class ClassList:
     names: dict[str, str]  # LabelName -> DisplayName (cleaned)
 
     def vocabulary(self) -> tuple[str, ...]:
-        """The boxable display names, sorted (TiO's fixed list of absent categories is the
-        V6 list's names; a V7 list gives its disambiguated names)."""
+        """The boxable display names, sorted: the absent categories with the adapter's
+        ``absent_categories: class_list`` (the default, ``tio``, draws from TiO's fixed
+        list, :mod:`tio_data.core.openimages_classes`, which is the V5/V6 list's names)."""
         return tuple(sorted(set(self.names.values())))
 
 
