@@ -1,16 +1,9 @@
-"""Recipes: typed, versioned YAML describing which sources and tasks make a corpus.
-
-A recipe names its sources (adapter + folder), and per output split the
-``(source, task, p)`` entries of TiO's mixing rule (spec §5). Unknown keys are an
-error, so a typo never silently changes a corpus. A recipe may instead be written as the
-changes it makes to another (``extends: full.yaml``, :class:`RecipeExtension`): an
-ablation is then the few entries it removes, and resolves to an ordinary :class:`Recipe`.
-
-A recipe is user input and is read defensively: the file must be a regular UTF-8 file of
-at most :data:`MAX_RECIPE_BYTES`; the YAML is read by :class:`_RecipeLoader`, which bounds
-what anchors and aliases expand to (a "billion laughs" document is refused before anything
-walks it), bounds nesting, refuses duplicate keys and keeps to JSON's data model. Every
-problem is a :class:`RecipeError` with one line naming the file.
+"""Recipes: typed, versioned YAML describing which sources and tasks make a corpus: its
+sources (adapter + folder) and, per output split, the ``(source, task, p)`` entries of
+TiO's mixing rule (spec §5). Unknown keys are an error, so a typo never silently changes
+a corpus; ``extends:`` writes an ablation as the changes it makes to another recipe. A
+recipe is user input, read defensively (:class:`_RecipeLoader`): every problem is a
+:class:`RecipeError` with one line naming the file.
 """
 
 from __future__ import annotations
@@ -274,9 +267,10 @@ class ImagesSpec(FrozenModel):
 class ExistenceSpec(FrozenModel):
     """The wording of the synthesized existence question (``openimages_existence``): the
     released prompts do not contain it, so it is the recipe's, not code's. Each text may
-    use ``{category}`` (the category asked about) and nothing else."""
+    use ``{category}`` (the category asked about) and ``{article}`` ("a" or "an", as the
+    category's name takes it: "is there an apple?") and nothing else."""
 
-    question: str = Field(default="is there a {category}?", min_length=1)
+    question: str = Field(default="is there {article} {category}?", min_length=1)
     # not "yes"/"no": YAML reads those keys as booleans
     answer_yes: str = Field(default="yes.", min_length=1, description="the category is there")
     answer_no: str = Field(default="no.", min_length=1, description="it is not")
@@ -293,9 +287,10 @@ class ExistenceSpec(FrozenModel):
                 fields = {f for _, f, _, _ in string.Formatter().parse(text) if f is not None}
             except ValueError as exc:
                 raise ValueError(f"existence.{name}: {exc}") from None
-            if not fields <= {"category"}:
+            if not fields <= {"category", "article"}:
                 raise ValueError(
-                    f"existence.{name} may only use {{category}}, found {sorted(fields)}"
+                    f"existence.{name} may only use {{category}} and {{article}}, found "
+                    f"{sorted(fields)}"
                 )
         return self
 

@@ -1,17 +1,7 @@
-"""The task contract and the task registry.
-
-A task renders one kind of record (``kind``, e.g. ``grounding_game``); which sources it
-renders is the adapters' to say (``SourceInfo.tasks``: a GuessWhat?! dialog and an InViG
-dialog are both grounding games, but each has its own tasks). For a record it can:
-
-* :meth:`TaskRenderer.draw` TiO's training-time choice (style by weight, then whatever
-  the style draws: a turn, an expression, a category and its count) from a seeded
-  generator the caller makes;
-* :meth:`TaskRenderer.expand` every valid choice (the recipe's ``draw: expand``);
-* :meth:`TaskRenderer.render` the (source, target) text of one :class:`Draw`.
-
-A renderer is a pure function of ``(record, draw, options)``: no randomness of its own,
-no I/O.
+"""The task contract and the task registry. A task renders one kind of record (``kind``);
+which sources it renders is the adapters' to say (``SourceInfo.tasks``). A renderer is a
+pure function of ``(record, draw, options)``: no randomness of its own, no I/O, so a
+sample is fixed by its seeded draw.
 """
 
 from __future__ import annotations
@@ -66,10 +56,15 @@ class Draw:
 @dataclass(frozen=True)
 class RenderOptions:
     """Recipe options a renderer reads: the stop-question form, and per source the
-    vocabulary a task may draw absent categories from (OpenImages' boxable classes)."""
+    vocabulary a task may draw absent categories from (for OpenImages, TiO's 601 boxable
+    names by default) and the aliases of the source's categories in that vocabulary (a
+    record category -> the vocabulary's name of the same class, where they differ: V7's
+    ``Ball (Object)`` is TiO's ``Ball``), so that an absent category is never the image's
+    own class under another name."""
 
     stop_form: StopForm = "released"
     vocabularies: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
+    category_aliases: Mapping[str, Mapping[str, str]] = field(default_factory=dict)
     extra: Mapping[str, Any] = field(default_factory=dict)
 
 
@@ -82,7 +77,17 @@ class Rendering:
 
 
 class TaskRenderer(ABC):
-    """One task of spec §4. Subclasses declare their kind and styles."""
+    """One task of spec §4. Subclasses declare their kind and styles. For a record a task can:
+
+    * :meth:`TaskRenderer.draw` TiO's training-time choice (style by weight, then whatever
+      the style draws: a turn, an expression, a category and its count) from a seeded
+      generator the caller makes;
+    * :meth:`TaskRenderer.expand` every valid choice (the recipe's ``draw: expand``);
+    * :meth:`TaskRenderer.render` the (source, target) text of one :class:`Draw`.
+
+    A renderer is a pure function of ``(record, draw, options)``: no randomness of its own,
+    no I/O.
+    """
 
     name: ClassVar[str]
     kind: ClassVar[RecordKind]
