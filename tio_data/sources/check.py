@@ -1,30 +1,9 @@
 """``tio-data sources check``: is a sources tree complete, readable and laid out as the
 adapters read it, and if not, what exactly to do.
 
-Why: a build finds a missing or misplaced file one error at a time, each after a scan. The
-check looks at everything a recipe needs at once and names each problem with its fix.
-
-What it does per recipe source, by default in seconds on a full tree:
-
-* the adapter lists its inputs (``discover``: stats and headers), so "a build can run" is
-  decided by the code the build runs;
-* before that, the mistakes downloads produce are looked for in the tree: an archive not
-  extracted, a folder one level too deep, an archive folder unpacked beside its documented
-  place (read there: said, not an error), a refs file of another ``split_by``, a V7 class
-  list beside V6 box files;
-* every input and side file: present, a regular file, its tail as its format ends (a JSON
-  document ends with ``}``/``]``, parquet with ``PAR1``, a pickle with ``.``, a zip with
-  its end record: a truncated download is seen without reading it), its size against the
-  catalog's published one, and against ``sources.lock.json`` (a file whose size or mtime
-  changed since is hashed and compared);
-* a sample of records read through the adapter (the smallest input files, a few records
-  each, image headers only): how many of their images exist, and what else is rejected.
-
-``deep`` hashes every file (against the catalog's sha256 and the lock) and reads every
-record, checking that every referenced image exists. A file that differs from the
-published one is a warning naming both values (another release, a subset), an error with
-``strict``. The report is :class:`CheckReport` (``schemas/sources_check.schema.json``).
-"""
+Why: a build finds a missing or misplaced file one error at a time, each after a scan; the
+check looks at everything a recipe needs at once and names each problem with its fix
+(what it looks at: :func:`check_sources`). The report is :class:`CheckReport`."""
 
 from __future__ import annotations
 
@@ -446,7 +425,21 @@ def check_sources(
     recipe_name: str | None = None,
     record_lock: bool = False,
 ) -> CheckReport:
-    """Check the tree ``sources_dir`` for ``recipe`` (see the module docstring).
+    """Check the tree ``sources_dir`` for ``recipe``, per recipe source:
+
+    * the adapter lists its inputs (``discover``: stats and headers), so "a build can run"
+      is decided by the code the build runs;
+    * before that, the mistakes downloads produce (:mod:`tio_data.sources.layout_mistakes`);
+    * every input and side file: present, a regular file, its tail as its format ends
+      (:func:`tio_data.sources.file_format.format_problem`), its size against the
+      catalog's published one and against ``sources.lock.json`` (a file whose size or
+      mtime changed since is hashed and compared);
+    * a sample of records read through the adapter (image headers only): how many of
+      their images exist, and what else is rejected.
+
+    ``deep`` hashes every file (against the catalog's sha256 and the lock) and reads every
+    record. A file that differs from the published one is a warning naming both values
+    (another release, a subset), an error with ``strict``.
     ``record_lock``: afterwards, record every file checked whole (present and readable)
     in ``sources.lock.json`` (hashing those not hashed yet), so that a later check sees
     any change; files already locked and unchanged keep their entry (and origin)."""
