@@ -143,9 +143,9 @@ def test_a_published_size_that_differs_is_a_warning_and_strict_makes_it_an_error
     (root / "DEMO.md").unlink()  # compare with the catalog as for a real tree
     recipe = load_recipe(resolve_recipe_path("full"))
     report = check_sources(recipe, root, load_catalog())
-    sized = [p for p in _problems(report) if p[1] == "openimages/class-descriptions-boxable.csv"]
+    sized = [p for p in _problems(report) if p[1] == "llava/llava_instruct_150k.json"]
     assert sized and sized[0][0] == "warning", sized
-    assert "the published file has 12,011" in sized[0][2]
+    assert "the published file has 228,941,895" in sized[0][2]
     assert report.ok
     strict = check_sources(recipe, root, load_catalog(), strict=True)
     assert not strict.ok
@@ -258,10 +258,10 @@ def test_a_v7_class_list_beside_v6_box_files_is_said(demo_sources: Path, tmp_pat
 def test_a_user_catalog_changes_what_check_compares(demo_sources: Path, tmp_path: Path) -> None:
     root = _copy(demo_sources, tmp_path / "own-release")
     (root / "DEMO.md").unlink()
-    size = (root / "openimages" / "class-descriptions-boxable.csv").stat().st_size
+    size = (root / "llava" / "llava_instruct_150k.json").stat().st_size
     user = tmp_path / "ours.yaml"
     user.write_text(
-        "entries:\n  - id: openimages/class-descriptions-boxable.csv\n"
+        "entries:\n  - id: llava/llava_instruct_150k.json\n"
         f"    bytes: {size}\n    sha256: null\n    seen_at: [our release]\n"
     )
     runner = CliRunner()
@@ -269,7 +269,7 @@ def test_a_user_catalog_changes_what_check_compares(demo_sources: Path, tmp_path
     published = CheckReport.model_validate_json(runner.invoke(app, args).output)
     merged = runner.invoke(app, [*args, "--catalog", str(user)])
     ours = CheckReport.model_validate_json(merged.output)
-    path = "openimages/class-descriptions-boxable.csv"
+    path = "llava/llava_instruct_150k.json"
     assert [p for p in _problems(published) if p[1] == path]
     assert not [p for p in _problems(ours) if p[1] == path]
 
