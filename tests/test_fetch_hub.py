@@ -1,0 +1,70 @@
+"""tio_data.sources.transfer.hub through huggingface_hub against a stand-in hub server
+(tests/hub_server.py): a demo hub copy lands where the adapter reads it, at the pinned
+commit, verified; a second fetch transfers nothing."""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from hub_server import HubServer, serve_hub
+
+from tio_data.sources.transfer.hub import HubError, HubFile, HubRepo, fetch_file, list_files
+
+FILES = {
+    "data/train-00000-of-00001.parquet": b"PAR1" + bytes(range(256)) * 40 + b"PAR1",
+    "data/validation-00000-of-00001.parquet": b"PAR1 validation PAR1",
+    "README.md": b"# card\n",
+}
+
+
+@pytest.fixture
+def hub() -> Iterator[HubServer]:
+    with serve_hub() as h:
+        yield h
+
+
+def test_a_pinned_repo_is_listed_fetched_and_verified(hub: HubServer, tmp_path: Path):
+    commit = hub.add_repo("jxu124/invig", FILES)
+    repo = HubRepo("jxu124/invig", commit, tmp_path / "invig")
+    files = list_files(repo, endpoint=hub.url)
+    assert [f.path for f in files] == sorted(p for p in FILES if p.startswith("data/"))
+    seen: list[tuple[str, int, int | None]] = []
+    got = [fetch_file(repo, f, endpoint=hub.url, progress=lambda *a: seen.append(a)) for f in files]
+    for fetched in got:
+        content = FILES[fetched.path]
+        assert fetched.dest == tmp_path / "invig" / fetched.path
+        assert fetched.dest.read_bytes() == content
+        assert fetched.sha256 == hashlib.sha256(content).hexdigest()
+        assert fetched.transferred == len(content)
+        assert fetched.origin == f"hub:jxu124/invig@{commit}/{fetched.path}"
+    assert seen and seen[-1][1] == seen[-1][2]
+    assert sum(hub.served.values()) == sum(len(FILES[f.path]) for f in files)
+    hub.served.clear()
+    again = [fetch_file(repo, f, endpoint=hub.url) for f in files]
+    assert [g.transferred for g in again] == [0, 0]
+    assert sum(hub.served.values()) == 0
+    assert not (tmp_path / "invig" / "README.md").exists()
+
+
+def test_a_sha256_other_than_the_listing_is_refused(hub: HubServer, tmp_path: Path):
+    commit = hub.add_repo("jxu124/guesswhat", FILES)
+    repo = HubRepo("jxu124/guesswhat", commit, tmp_path / "gw")
+    path = "data/validation-00000-of-00001.parquet"
+    wrong = HubFile(path, len(FILES[path]), "0" * 64)
+    with pytest.raises(HubError, match=r"sha256 mismatch: expected 0{64}, got "):
+        fetch_file(repo, wrong, endpoint=hub.url)
+
+
+def test_a_branch_is_not_a_pinned_revision(hub: HubServer, tmp_path: Path):
+    hub.add_repo("jxu124/refcoco", FILES)
+    with pytest.raises(HubError, match="not a commit hash"):
+        list_files(HubRepo("jxu124/refcoco", "main", tmp_path), endpoint=hub.url)
+
+
+def test_an_unknown_revision_is_one_error(hub: HubServer, tmp_path: Path):
+    hub.add_repo("jxu124/refcoco", FILES)
+    with pytest.raises(HubError, match="cannot list the files"):
+        list_files(HubRepo("jxu124/refcoco", "f" * 40, tmp_path), endpoint=hub.url)
