@@ -3,7 +3,7 @@ scripts/constraints.txt) accepts, on 127.0.0.1, serving dataset repositories fro
 
 What it answers (../shared/spec/acquisition.md, "Talking to the hub in tests"):
 
-* ``GET /api/datasets/{repo}/revision/{rev}[?blobs=true]``: JSON with ``id``, ``sha`` and
+* ``GET /api/datasets/{repo}[/revision/{rev}][?blobs=true]``: JSON with ``id``, ``sha`` and
   ``siblings[]`` (``rfilename``; with blobs: ``size``, ``blobId``, ``lfs`` {size, sha256,
   pointerSize});
 * ``HEAD``/``GET /datasets/{repo}/resolve/{rev}/{path}``: ``X-Repo-Commit``, ``ETag`` and
@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from urllib.parse import unquote, urlsplit
 
-_API = re.compile(r"^/api/datasets/(?P<repo>[^/]+/[^/]+)/revision/(?P<rev>[^/]+)$")
+_API = re.compile(r"^/api/datasets/(?P<repo>[^/]+/[^/]+)(?:/revision/(?P<rev>[^/]+))?$")
 _RESOLVE = re.compile(r"^/datasets/(?P<repo>[^/]+/[^/]+)/resolve/(?P<rev>[^/]+)/(?P<path>.+)$")
 _RANGE = re.compile(r"^bytes=(\d+)-(\d*)$")
 
@@ -73,7 +73,8 @@ def _handler(hub: HubServer) -> type[BaseHTTPRequestHandler]:
             parts = urlsplit(self.path)
             path = unquote(parts.path)
             if m := _API.match(path):
-                self._info(m["repo"], m["rev"], "blobs=true" in parts.query.lower())
+                rev = m["rev"] or "main"
+                self._info(m["repo"], rev, "blobs=true" in parts.query.lower())
             elif m := _RESOLVE.match(path):
                 self._file(m["repo"], m["rev"], m["path"], body)
             else:

@@ -11,7 +11,14 @@ from pathlib import Path
 import pytest
 from hub_server import HubServer, serve_hub
 
-from tio_data.sources.transfer.hub import HubError, HubFile, HubRepo, fetch_file, list_files
+from tio_data.sources.transfer.hub import (
+    HubError,
+    HubFile,
+    HubRepo,
+    fetch_file,
+    list_files,
+    resolve_revision,
+)
 
 FILES = {
     "data/train-00000-of-00001.parquet": b"PAR1" + bytes(range(256)) * 40 + b"PAR1",
@@ -39,7 +46,7 @@ def test_a_pinned_repo_is_listed_fetched_and_verified(hub: HubServer, tmp_path: 
         assert fetched.dest.read_bytes() == content
         assert fetched.sha256 == hashlib.sha256(content).hexdigest()
         assert fetched.transferred == len(content)
-        assert fetched.origin == f"hub:jxu124/invig@{commit}/{fetched.path}"
+        assert fetched.origin == f"hf://datasets/jxu124/invig@{commit}/{fetched.path}"
     assert seen and seen[-1][1] == seen[-1][2]
     assert sum(hub.served.values()) == sum(len(FILES[f.path]) for f in files)
     hub.served.clear()
@@ -68,3 +75,10 @@ def test_an_unknown_revision_is_one_error(hub: HubServer, tmp_path: Path):
     hub.add_repo("jxu124/refcoco", FILES)
     with pytest.raises(HubError, match="cannot list the files"):
         list_files(HubRepo("jxu124/refcoco", "f" * 40, tmp_path), endpoint=hub.url)
+
+
+def test_the_default_branch_resolves_to_its_commit(hub: HubServer):
+    commit = hub.add_repo("jxu124/refcocog", FILES)
+    assert resolve_revision("jxu124/refcocog", None, endpoint=hub.url) == commit
+    assert resolve_revision("jxu124/refcocog", "main", endpoint=hub.url) == commit
+    assert resolve_revision("x/y", commit) == commit  # a commit: no request

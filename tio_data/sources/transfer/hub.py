@@ -66,10 +66,35 @@ class HubFetched:
 
     @property
     def origin(self) -> str:
-        return f"hub:{self.repo}@{self.revision}/{self.path}"
+        return hub_origin(self.repo, self.revision, self.path)
 
 
 HubProgressFn = Callable[[str, int, int | None], None]  # (path, bytes done, total)
+
+
+def hub_origin(repo: str, revision: str, path: str, repo_type: str = "dataset") -> str:
+    """A hub file's origin as the lock records it: ``hf://datasets/{repo}@{rev}/{path}``."""
+    return f"hf://{repo_type}s/{repo}@{revision}/{path}"
+
+
+def resolve_revision(
+    repo: str, revision: str | None, *, endpoint: str | None = None, repo_type: str = "dataset"
+) -> str:
+    """The commit ``revision`` names (a branch, a tag, or None: the default branch): what
+    a fetch pins when the catalog names no commit, and records in the lock."""
+    if revision is not None and _COMMIT.match(revision):
+        return revision
+    from huggingface_hub import HfApi
+    from huggingface_hub.errors import HfHubHTTPError
+
+    api = HfApi(endpoint=endpoint, token=False if endpoint else None)
+    try:
+        info = api.repo_info(repo, repo_type=repo_type, revision=revision)
+    except (HfHubHTTPError, OSError) as exc:
+        raise HubError(f"hub {repo}@{revision or 'default branch'}: {exc}") from None
+    if not isinstance(info.sha, str) or not _COMMIT.match(info.sha):
+        raise HubError(f"hub {repo}@{revision or 'default branch'}: the hub gave no commit")
+    return info.sha
 
 
 def list_files(repo: HubRepo, *, endpoint: str | None = None) -> list[HubFile]:
