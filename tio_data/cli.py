@@ -9,6 +9,7 @@ import shutil
 import sys
 import time
 from collections.abc import Callable
+from contextlib import nullcontext
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, Literal, TypeVar
 
@@ -36,6 +37,12 @@ schema_app = typer.Typer(
     no_args_is_help=True,
 )
 app.add_typer(schema_app, name="schema")
+sources_app = typer.Typer(
+    help="Getting the sources: where each is published, what a tree holds, fetching them.\n\n"
+    "Example: tio-data sources fetch --recipe full --to /data --dry-run",
+    no_args_is_help=True,
+)
+app.add_typer(sources_app, name="sources")
 # Piped or captured output gets a wide console: 80 columns would fold task names.
 console = Console(width=None if sys.stdout.isatty() else 160)
 err_console = Console(stderr=True, soft_wrap=True)
@@ -100,7 +107,6 @@ StrictLeakageOption = Annotated[
 def _unknown_images_policy(strict: bool | None) -> Literal["error", "warn"] | None:
     """The recipe override of ``--strict-leakage`` / ``--allow-unknown-evaluation-images``."""
     return None if strict is None else "error" if strict else "warn"
-
 
 
 def default_workers() -> int:
@@ -853,6 +859,186 @@ def export_command(
         f"{b['from_tokens']} decoded from TiO's tokens)",
         highlight=False,
     )
+
+
+# ------------------------------------------------------------------------- sources fetch
+
+CatalogOption = Annotated[
+    Path | None,
+    typer.Option(
+        help="A catalog file merged onto the bundled one by entry id (same schema: "
+        "schemas/catalog.schema.json): mirrors, internal caches, moved hosts."
+    ),
+]
+
+
+@sources_app.command("fetch")
+def sources_fetch(
+    recipe: RecipeOption,
+    to: Annotated[Path, typer.Option(help="The sources folder to fill (a build's --sources).")],
+    only: Annotated[
+        list[str] | None, typer.Option(help="Only this recipe source (repeatable).")
+    ] = None,
+    dry_run: Annotated[
+        bool, typer.Option("--dry-run", help="Print the plan (what, from where, bytes) only.")
+    ] = False,
+    workers: Annotated[int, typer.Option(min=1, help="Transfers at a time.")] = 4,
+    hub_endpoint: Annotated[
+        str | None,
+        typer.Option(help="A hub mirror (default: huggingface_hub's, HF_ENDPOINT if set)."),
+    ] = None,
+    s3_endpoint: Annotated[
+        str | None, typer.Option(help="An S3 endpoint serving the OpenImages bucket (a mirror).")
+    ] = None,
+    catalog: CatalogOption = None,
+    keep_archives: Annotated[
+        bool, typer.Option(help="Keep each archive beside what it extracted.")
+    ] = False,
+) -> None:
+    """Fetch what a recipe needs into a sources folder, laid out as the adapters read it.
+
+    HTTP files resume after a kill (Range), retry with backoff (429 Retry-After honoured),
+    fall back to mirrors and are checked against the published size and sha256; archives
+    are extracted safely; hub files come at a pinned commit; OpenImages images only those
+    the records name, from the public bucket. Every file is recorded in
+    DIR/sources.lock.json. Manual sources print what to do.
+
+    Example: tio-data sources fetch --recipe full --to /data --dry-run
+    Example: tio-data sources fetch --recipe ivg --to /data --only invig --workers 8
+    """
+    from tio_data.config.recipe import load_recipe
+    from tio_data.sources.catalog import load_catalog
+    from tio_data.sources.transfer.fetch import LineEvents, check_disk, human_bytes, run_plan
+    from tio_data.sources.transfer.plan import make_plan
+
+    def planned():  # type: ignore[no-untyped-def]
+        return make_plan(
+            load_recipe(recipe),
+            to,
+            load_catalog(catalog),
+            only=only,
+            hub_endpoint=hub_endpoint,
+            s3_endpoint=s3_endpoint,
+            keep_archives=keep_archives,
+        )
+
+    plan = _run(planned)
+    _print_fetch_plan(plan)
+    if dry_run:
+        need, free = _run(lambda: check_disk(plan))
+        console.print(
+            f"dry run: {len(plan.todo)} item(s) to fetch, {human_bytes(plan.download_bytes)} "
+            f"to transfer, {human_bytes(need)} of disk needed, {human_bytes(free)} free",
+            highlight=False,
+        )
+        return
+    bar = _FetchBar() if sys.stderr.isatty() else None
+    events = bar or LineEvents(lambda t: err_console.print(plain(t), highlight=False))
+    with bar or nullcontext():
+        report = _run(
+            lambda: run_plan(
+                plan,
+                workers=workers,
+                events=events,
+                hub_endpoint=hub_endpoint,
+                keep_archives=keep_archives,
+            )
+        )
+    fetched = sum(o.status == "fetched" for o in report.outcomes)
+    present = sum(o.status == "present" for o in report.outcomes)
+    console.print(
+        f"{fetched} item(s) fetched, {present} already there; "
+        f"{report.transferred:,} bytes transferred into {plain(to)}",
+        highlight=False,
+    )
+    for o in report.outcomes:
+        if o.status == "manual":
+            console.print(f"by hand: {plain(o.item.dest)}: {plain(o.detail)}", highlight=False)
+    for o in report.failed:
+        print_error(f"{o.item.entry} -> {o.item.dest}: {o.detail}")
+    if report.failed:
+        raise typer.Exit(2)
+    console.print(f"next: tio-data sources check --recipe {plain(recipe)} --sources {plain(to)}")
+
+
+def _print_fetch_plan(plan: Any) -> None:
+    from tio_data.sources.transfer.fetch import human_bytes
+
+    table = Table(title=f"fetch plan into {plain(plan.root)}", show_lines=False)
+    for col in ("to", "for", "from", "bytes", "state"):
+        table.add_column(col, overflow="fold")
+    for item in plan.items:
+        size = "?" if item.bytes is None else human_bytes(item.bytes)
+        manual = hasattr(item, "instruction")
+        state = "done" if item.done else ("by hand" if manual else "to fetch")
+        table.add_row(
+            plain(item.dest),
+            plain(", ".join(item.sources)),
+            plain(item.origin),
+            size,
+            state + (f" ({plain(item.note)})" if item.note and not item.done else ""),
+        )
+    console.print(table)
+    if plan.not_in_catalog:
+        console.print(
+            "not in the catalog (nothing fetched): " + plain(", ".join(plan.not_in_catalog))
+        )
+
+
+class _FetchBar:
+    """A rich progress bar per item, on stderr (a terminal)."""
+
+    def __init__(self) -> None:
+        from rich.progress import (
+            BarColumn,
+            DownloadColumn,
+            Progress,
+            TextColumn,
+            TransferSpeedColumn,
+        )
+
+        self.bar = Progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            DownloadColumn(),
+            TransferSpeedColumn(),
+            console=err_console,
+            transient=False,
+        )
+        self.tasks: dict[str, Any] = {}
+
+    def __enter__(self) -> _FetchBar:
+        self.bar.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.bar.stop()
+
+    def begin(self, item: Any) -> None:
+        if not item.done:
+            self.tasks[item.dest] = self.bar.add_task(plain(item.dest), total=item.bytes)
+
+    def progress(self, item: Any, done: int, total: int | None, rate: float) -> None:
+        task = self.tasks.get(item.dest)
+        if task is not None:
+            label = (
+                f"{plain(item.dest)}: {done:,}/{total or '?'} images"
+                if item.images is not None
+                else None
+            )
+            self.bar.update(
+                task, completed=done, total=total, description=label or plain(item.dest)
+            )
+
+    def end(self, outcome: Any) -> None:
+        task = self.tasks.get(outcome.item.dest)
+        if task is not None:
+            total = self.bar.tasks[task].total
+            self.bar.update(task, completed=total or self.bar.tasks[task].completed)
+        if outcome.status == "failed":
+            self.bar.console.print(
+                f"[red]failed[/] {plain(outcome.item.dest)}: {plain(outcome.detail)}"
+            )
 
 
 if __name__ == "__main__":  # pragma: no cover

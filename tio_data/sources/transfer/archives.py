@@ -115,6 +115,8 @@ def extract(
             raise ArchiveError(f"{archive}: neither a zip nor a tar archive")
         top_level = tuple(sorted(p.name for p in staging.iterdir()))
         _move_into(staging, target)
+    except OSError as exc:  # a full disk, a read-only target: nothing of it is left
+        raise ArchiveError(f"{archive}: cannot extract into {target}: {exc}") from None
     finally:
         _remove_tree(staging)
     record = {

@@ -333,7 +333,13 @@ def _stream(
                 ) from None
             if not chunk:
                 break
-            fh.write(chunk)
+            try:
+                fh.write(chunk)
+            except OSError as exc:  # a full disk: retrying cannot help, the partial is kept
+                raise DownloadError(
+                    f"cannot write {partial.path} after {partial.size} bytes: "
+                    f"{exc.strerror or exc}; free space and rerun (it resumes from there)"
+                ) from None
             partial.hasher.update(chunk)
             partial.size += len(chunk)
             gained += len(chunk)

@@ -19,6 +19,7 @@ lets every file be checked against its published sha256 after the download.
 from __future__ import annotations
 
 import fnmatch
+import importlib
 import os
 import re
 from collections.abc import Callable
@@ -85,12 +86,11 @@ def resolve_revision(
     if revision is not None and _COMMIT.match(revision):
         return revision
     from huggingface_hub import HfApi
-    from huggingface_hub.errors import HfHubHTTPError
 
     api = HfApi(endpoint=endpoint, token=False if endpoint else None)
     try:
         info = api.repo_info(repo, repo_type=repo_type, revision=revision)
-    except (HfHubHTTPError, OSError) as exc:
+    except _network_errors() as exc:
         raise HubError(f"hub {repo}@{revision or 'default branch'}: {exc}") from None
     if not isinstance(info.sha, str) or not _COMMIT.match(info.sha):
         raise HubError(f"hub {repo}@{revision or 'default branch'}: the hub gave no commit")
@@ -101,14 +101,13 @@ def list_files(repo: HubRepo, *, endpoint: str | None = None) -> list[HubFile]:
     """The repository's files at the revision that match ``allow_patterns``, sorted."""
     _check_revision(repo)
     from huggingface_hub import HfApi
-    from huggingface_hub.errors import HfHubHTTPError
 
     api = HfApi(endpoint=endpoint, token=False if endpoint else None)
     try:
         info = api.repo_info(
             repo.repo, repo_type=repo.repo_type, revision=repo.revision, files_metadata=True
         )
-    except (HfHubHTTPError, OSError) as exc:
+    except _network_errors() as exc:
         raise HubError(f"hub {repo.repo}@{repo.revision}: cannot list the files: {exc}") from None
     found = []
     for sibling in info.siblings or []:
@@ -130,7 +129,6 @@ def fetch_file(
     """One file into ``repo.dest / file.path``, checked against its listed size and sha256."""
     _check_revision(repo)
     from huggingface_hub import hf_hub_download
-    from huggingface_hub.errors import HfHubHTTPError
 
     dest = repo.dest / file.path
     before = dest.stat().st_size if dest.is_file() else None
@@ -145,7 +143,7 @@ def fetch_file(
             token=False if endpoint else None,
             tqdm_class=_tqdm_for(file.path, progress),
         )
-    except (HfHubHTTPError, OSError, ValueError) as exc:
+    except (*_network_errors(), ValueError) as exc:
         raise HubError(f"hub {repo.repo}@{repo.revision}/{file.path}: {exc}") from None
     path = Path(str(got))
     size = path.stat().st_size
@@ -162,6 +160,24 @@ def fetch_file(
         )
     fresh = before is None or before != size
     return HubFetched(repo.repo, repo.revision, file.path, path, size, sha, size if fresh else 0)
+
+
+def _network_errors() -> tuple[type[BaseException], ...]:
+    """What huggingface_hub raises for an unreachable or refusing hub: its HTTP errors,
+    and the transport's (httpx2, httpx or requests, by version), which it lets through."""
+    from huggingface_hub.errors import HfHubHTTPError
+
+    found: list[type[BaseException]] = [HfHubHTTPError, OSError]
+    for module, name in (
+        ("httpx2", "HTTPError"),
+        ("httpx", "HTTPError"),
+        ("requests", "RequestException"),
+    ):
+        try:
+            found.append(getattr(importlib.import_module(module), name))
+        except (ImportError, AttributeError):
+            continue
+    return tuple(found)
 
 
 def _check_revision(repo: HubRepo) -> None:
