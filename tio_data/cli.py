@@ -933,7 +933,7 @@ def sources_fetch(
         )
         return
     bar = _FetchBar() if sys.stderr.isatty() else None
-    events = bar or LineEvents(lambda t: err_console.print(plain(t), highlight=False))
+    events = bar or LineEvents(lambda t: console.print(plain(t), highlight=False))
     with bar or nullcontext():
         report = _run(
             lambda: run_plan(
@@ -954,9 +954,12 @@ def sources_fetch(
     for o in report.outcomes:
         if o.status == "manual":
             console.print(f"by hand: {plain(o.item.dest)}: {plain(o.detail)}", highlight=False)
-    for o in report.failed:
-        print_error(f"{o.item.entry} -> {o.item.dest}: {o.detail}")
-    if report.failed:
+    if report.failed or report.lock_problem:  # one line, each reason; a rerun resumes
+        failed = [f"{o.item.dest}: {o.detail}" for o in report.failed]
+        failed += [report.lock_problem] if report.lock_problem else []
+        print_error(
+            f"{len(report.failed)} item(s) not fetched (rerun to resume): " + "; ".join(failed)
+        )
         raise typer.Exit(2)
     console.print(f"next: tio-data sources check --recipe {plain(recipe)} --sources {plain(to)}")
 

@@ -74,6 +74,7 @@ class Outcome:
 @dataclass(frozen=True)
 class FetchReport:
     outcomes: tuple[Outcome, ...]
+    lock_problem: str | None = None  # the lock file could not be written
 
     @property
     def transferred(self) -> int:
@@ -158,7 +159,7 @@ def run_plan(
                 outcome = Outcome(item, "present" if item.done else "manual", 0, item.instruction)
                 events.end(outcome)
                 outcomes.append(outcome)
-    return FetchReport(tuple(outcomes))
+    return FetchReport(tuple(outcomes), book.problem)
 
 
 def _fetch_item(
@@ -179,6 +180,8 @@ def _fetch_item(
         return _fetch_hub(item, root, book, events, hub_endpoint)
     except (DownloadError, ArchiveError, HubError, lockfile.LockError) as exc:
         return Outcome(item, "failed", 0, str(exc))
+    except OSError as exc:  # the local side (a full disk) after the transfer
+        return Outcome(item, "failed", 0, f"{exc.filename or item.dest}: {exc.strerror or exc}")
 
 
 def _fetch_http(
@@ -280,6 +283,7 @@ class _Book:
         self.mutex = threading.Lock()
         self.saved = time.monotonic()
         self.dirty = False
+        self.problem: str | None = None
 
     def __enter__(self) -> _Book:
         return self
@@ -313,12 +317,20 @@ class _Book:
         return looks_complete_jpeg(path)
 
     def save(self) -> None:
+        """Write the lock; a failure (a full disk) is kept for the report, never raised
+        from a transfer's thread: the files themselves are in place either way."""
         with self.mutex:
             if not self.dirty:
                 return
             files = sorted(self.entries.values(), key=lambda e: e.path)
-            lockfile.save(self.root, lockfile.SourcesLock(files=files))
-            self.saved, self.dirty = time.monotonic(), False
+            try:
+                lockfile.save(self.root, lockfile.SourcesLock(files=files))
+            except OSError as exc:
+                self.problem = (
+                    f"cannot write {self.root / lockfile.LOCK_NAME}: {exc.strerror or exc}"
+                )
+                return
+            self.saved, self.dirty, self.problem = time.monotonic(), False, None
 
 
 @contextmanager

@@ -177,6 +177,21 @@ def download(
     policy = policy or RetryPolicy()
     if not item.urls:
         raise DownloadError(f"{item.dest}: no URL to fetch it from")
+    try:
+        return _download(item, policy, progress, sleep)
+    except OSError as exc:  # the local side: a full disk, a read-only folder
+        raise DownloadError(
+            f"cannot write {item.partial}: {exc.strerror or exc}; free space and rerun "
+            "(it resumes from the bytes already there)"
+        ) from None
+
+
+def _download(
+    item: HttpFile,
+    policy: RetryPolicy,
+    progress: ProgressFn | None,
+    sleep: Callable[[float], None],
+) -> Downloaded:
     if item.dest.exists():
         return _verify_existing(item)
     item.dest.parent.mkdir(parents=True, exist_ok=True)
@@ -325,7 +340,7 @@ def _stream(
     with open(partial.path, "ab") as fh:
         while True:
             try:
-                chunk = response.read(policy.chunk)
+                chunk = response.read1(policy.chunk)  # what arrived: a slow body still moves
             except (OSError, http.client.HTTPException) as exc:  # cut, reset, stalled
                 fh.flush()
                 raise _Retry(
