@@ -85,9 +85,7 @@ def resolve_revision(
     a fetch pins when the catalog names no commit, and records in the lock."""
     if revision is not None and _COMMIT.match(revision):
         return revision
-    from huggingface_hub import HfApi
-
-    api = HfApi(endpoint=endpoint, token=False if endpoint else None)
+    api = _hub().HfApi(endpoint=endpoint, token=False if endpoint else None)
     try:
         info = api.repo_info(repo, repo_type=repo_type, revision=revision)
     except _network_errors() as exc:
@@ -100,9 +98,7 @@ def resolve_revision(
 def list_files(repo: HubRepo, *, endpoint: str | None = None) -> list[HubFile]:
     """The repository's files at the revision that match ``allow_patterns``, sorted."""
     _check_revision(repo)
-    from huggingface_hub import HfApi
-
-    api = HfApi(endpoint=endpoint, token=False if endpoint else None)
+    api = _hub().HfApi(endpoint=endpoint, token=False if endpoint else None)
     try:
         info = api.repo_info(
             repo.repo, repo_type=repo.repo_type, revision=repo.revision, files_metadata=True
@@ -128,8 +124,7 @@ def fetch_file(
 ) -> HubFetched:
     """One file into ``repo.dest / file.path``, checked against its listed size and sha256."""
     _check_revision(repo)
-    from huggingface_hub import hf_hub_download
-
+    hf_hub_download = _hub().hf_hub_download
     dest = repo.dest / file.path
     before = dest.stat().st_size if dest.is_file() else None
     try:
@@ -160,6 +155,16 @@ def fetch_file(
         )
     fresh = before is None or before != size
     return HubFetched(repo.repo, repo.revision, file.path, path, size, sha, size if fresh else 0)
+
+
+def _hub() -> Any:
+    """huggingface_hub, or a one-line error naming the extra that installs it."""
+    try:
+        return importlib.import_module("huggingface_hub")
+    except ImportError as exc:
+        raise HubError(
+            f"hub files need huggingface_hub ({exc}): pip install 'tio-data[fetch]'"
+        ) from None
 
 
 def _network_errors() -> tuple[type[BaseException], ...]:

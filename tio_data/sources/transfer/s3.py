@@ -122,9 +122,14 @@ def looks_complete_jpeg(path: Path) -> bool:
 
 def make_client(spec: BucketSpec, workers: int) -> Any:
     """An anonymous S3 client (no credential is looked up or sent)."""
-    import botocore.session
-    from botocore import UNSIGNED
-    from botocore.config import Config
+    try:
+        import botocore.session
+        from botocore import UNSIGNED
+        from botocore.config import Config
+    except ImportError as exc:
+        raise BucketError(
+            f"OpenImages images need botocore ({exc}): pip install 'tio-data[fetch]'"
+        ) from None
 
     session = botocore.session.get_session()
     config = Config(
