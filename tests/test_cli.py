@@ -43,6 +43,7 @@ HELP_COMMANDS = [
     ["sources"],
     ["sources", "list"],
     ["sources", "check"],
+    ["sources", "fetch"],
 ]
 
 
