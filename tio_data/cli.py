@@ -1027,14 +1027,10 @@ class _FetchBar:
     def progress(self, item: Any, done: int, total: int | None, rate: float) -> None:
         task = self.tasks.get(item.dest)
         if task is not None:
-            label = (
-                f"{plain(item.dest)}: {done:,}/{total or '?'} images"
-                if item.images is not None
-                else None
-            )
-            self.bar.update(
-                task, completed=done, total=total, description=label or plain(item.dest)
-            )
+            label = plain(item.dest)
+            if hasattr(item, "image_specs"):  # counted in images, not bytes
+                label += f": {done:,}/{total or '?'} images"
+            self.bar.update(task, completed=done, total=total, description=label)
 
     def end(self, outcome: Any) -> None:
         task = self.tasks.get(outcome.item.dest)

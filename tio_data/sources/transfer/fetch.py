@@ -284,6 +284,7 @@ class _Book:
         self.saved = time.monotonic()
         self.dirty = False
         self.problem: str | None = None
+        self.every = _SAVE_EVERY  # grows with the lock: a save never takes over 5 % of the time
 
     def __enter__(self) -> _Book:
         return self
@@ -304,7 +305,7 @@ class _Book:
         with self.mutex:
             self.entries[new.path] = new
             self.dirty = True
-            due = time.monotonic() - self.saved > _SAVE_EVERY
+            due = time.monotonic() - self.saved > self.every
         if due:
             self.save()
 
@@ -323,6 +324,7 @@ class _Book:
             if not self.dirty:
                 return
             files = sorted(self.entries.values(), key=lambda e: e.path)
+            started = time.monotonic()
             try:
                 lockfile.save(self.root, lockfile.SourcesLock(files=files))
             except OSError as exc:
@@ -331,6 +333,7 @@ class _Book:
                 )
                 return
             self.saved, self.dirty, self.problem = time.monotonic(), False, None
+            self.every = max(_SAVE_EVERY, 20 * (self.saved - started))
 
 
 @contextmanager

@@ -24,6 +24,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
+from typing import Any
 
 from tio_data.adapters import get_adapter
 from tio_data.config.recipe import Recipe, SourceSpec
@@ -314,7 +315,7 @@ def _hub_item(
     root: Path,
     book: Book,
     endpoint: str | None,
-    common: dict,
+    common: dict[str, Any],
 ) -> HubItem:
     e = w.entry
     local = root / w.local_dir
