@@ -259,7 +259,9 @@ def _item(
     )
 
 
-def _http_item(w: _Wanted, root: Path, book: Book, keep_archives: bool, common: dict) -> HttpItem:
+def _http_item(
+    w: _Wanted, root: Path, book: Book, keep_archives: bool, common: dict[str, Any]
+) -> HttpItem:
     e = w.entry
     assert e.origin.type == "http"
     dest = root / w.dest
@@ -387,7 +389,9 @@ def _hub_locked(book: Book, root: Path, local: Path, f: HubFile, repo: HubRepo) 
     )
 
 
-def _images_item(w: _Wanted, spec: BucketSpec, root: Path, book: Book, common: dict) -> ImagesItem:
+def _images_item(
+    w: _Wanted, spec: BucketSpec, root: Path, book: Book, common: dict[str, Any]
+) -> ImagesItem:
     """The images known now (from the files on disk); the fetch counts again after the
     files that name them are in place."""
     specs = tuple(sorted({n: s for n, s in w.sources}.items()))
