@@ -82,3 +82,43 @@ def test_the_default_branch_resolves_to_its_commit(hub: HubServer):
     assert resolve_revision("jxu124/refcocog", None, endpoint=hub.url) == commit
     assert resolve_revision("jxu124/refcocog", "main", endpoint=hub.url) == commit
     assert resolve_revision("x/y", commit) == commit  # a commit: no request
+
+
+def test_a_fetch_pins_the_default_branch_in_the_lock(hub: HubServer, tmp_path: Path):
+    """A catalog entry without a revision takes the default branch's commit once; the lock
+    keeps it, so a rerun after the branch moved neither refetches nor mixes commits."""
+    import yaml
+
+    from tio_data.config.recipe import load_recipe, resolve_recipe_path
+    from tio_data.sources.catalog import load_catalog
+    from tio_data.sources.transfer.fetch import run_plan
+    from tio_data.sources.transfer.plan import make_plan
+
+    repo = "liuhaotian/LLaVA-Instruct-150K"
+    first = hub.add_repo(repo, {"detail_23k.json": b"[]"}, commit="1" * 40)
+    entry = {
+        "id": "llava/detail_23k.json",
+        "origin": {"type": "hub", "repo": repo, "revision": None, "files": "detail_23k.json"},
+        "approx_bytes": None,
+        "sha256": None,
+    }
+    (tmp_path / "c.yaml").write_text(yaml.safe_dump({"entries": [entry]}))
+    catalog = load_catalog(tmp_path / "c.yaml")
+    recipe = load_recipe(resolve_recipe_path("full"))
+    to = tmp_path / "sources"
+    (to / "coco" / "train2017").mkdir(parents=True)  # LLaVA's images: there (nothing fetched)
+
+    def fetch() -> int:
+        plan = make_plan(recipe, to, catalog, only=["llava_detail_23k"], hub_endpoint=hub.url)
+        assert [i.entry for i in plan.items if not i.done] in ([], ["llava/detail_23k.json"])
+        report = run_plan(plan, hub_endpoint=hub.url)
+        assert not report.failed
+        return report.transferred
+
+    assert fetch() == 2
+    lock = (to / "sources.lock.json").read_text()
+    assert f"hf://datasets/{repo}@{first}/detail_23k.json" in lock
+    hub.add_repo(repo, {"detail_23k.json": b"[1, 2]"}, commit="2" * 40)  # main moved on
+    hub.served.clear()
+    assert fetch() == 0 and sum(hub.served.values()) == 0
+    assert (to / "llava" / "detail_23k.json").read_bytes() == b"[]"

@@ -179,6 +179,8 @@ def test_a_dead_mirror_falls_back_to_the_next(tmp_path: Path, packed: Packed, se
     assert got.returncode == 0, got.stderr
     paths = [r.path for r in server.requests]
     assert paths.index(f"/moved/{entry}") < paths.index(f"/{entry}")
+    assert f"fetch {entry}: from {server.url}/moved/{entry}" in got.stdout  # lines, not a bar
+    assert f"done {entry}: " in got.stdout
     lock = (tmp_path / "s" / "sources.lock.json").read_text()
     assert f'"origin": "{server.url}/{entry}"' in lock
 
