@@ -187,3 +187,27 @@ def test_a_different_file_in_place_is_never_overwritten(server: FileServer, tmp_
     with pytest.raises(DownloadError, match="remove it to fetch it again"):
         download(it, policy=FAST)
     assert it.dest.read_bytes() == b"mine"
+
+
+def test_a_stalled_body_is_a_cut_and_resumed(server: FileServer, tmp_path: Path):
+    """No byte for longer than the read timeout: the request is dropped and the rest
+    asked for with Range (the server's stalled answer never completes)."""
+    server.add("/f", DATA)
+    server.fail("/f", Fault("hold", after=100_000))
+    policy = RetryPolicy(attempts=3, backoff=0.01, timeout=0.5, chunk=16_384)
+    it = item(server, tmp_path, "/f", sha256=SHA)
+    download(it, policy=policy)
+    assert it.dest.read_bytes() == DATA
+    assert [r.range for r in server.requests] == [None, "bytes=100000-"]
+
+
+def test_retry_after_as_seconds_or_a_date():
+    from datetime import UTC, datetime, timedelta
+    from email.utils import format_datetime
+
+    from tio_data.sources.transfer.http import _retry_after
+
+    assert _retry_after("120") == 120.0
+    later = format_datetime(datetime.now(UTC) + timedelta(seconds=3600), usegmt=True)
+    assert 3500 < (_retry_after(later) or 0) <= 3600
+    assert _retry_after("soon") is None and _retry_after(None) is None
