@@ -5,6 +5,7 @@ disk; the plan and the disk check alone."""
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import time
@@ -285,3 +286,33 @@ def test_a_dry_run_prints_the_plan_and_fetches_nothing(
     assert got.returncode == 0, got.stderr
     assert "dry run: 5 item(s) to fetch" in got.stdout and "coco/train2014.zip" in got.stdout
     assert not server.requests and not (tmp_path / "s").exists()
+
+
+def test_the_images_are_checked_against_the_disk_once_counted(
+    tmp_path: Path, demo: Path, packed: Packed, monkeypatch: pytest.MonkeyPatch
+):
+    """The images a recipe needs are known once the box CSVs are there: a count that does
+    not fit is an error naming the image_ids option, before any image is asked for."""
+    from tio_data.sources.transfer.fetch import run_plan
+
+    to = tmp_path / "s"
+    shutil.copytree(demo / "openimages", to / "openimages", ignore=shutil.ignore_patterns("*.jpg"))
+    urls = {e: [f"http://127.0.0.1:9/{e}"] for e in packed.files}  # never asked: all there
+    path = catalog_file(tmp_path / "c.yaml", urls, packed, invig_revision="0" * 40, published=False)
+    recipe = load_recipe(resolve_recipe_path("full"))
+    plan = make_plan(recipe, to, load_catalog(path), only=["openimages"])
+    calls: list[Path] = []
+
+    class Usage:
+        def __init__(self, free: int) -> None:
+            self.free = free
+
+    def usage(where: Path) -> Usage:  # the plan fits; the images, counted, do not
+        calls.append(where)
+        return Usage(10**15 if len(calls) == 1 else 1000)
+
+    monkeypatch.setattr(fetch_module.shutil, "disk_usage", usage)
+    report = run_plan(plan)
+    assert [o.item.entry for o in report.failed] == ["openimages/images"]
+    assert "images to fetch" in report.failed[0].detail and "image_ids" in report.failed[0].detail
+    assert not list((to / "openimages").glob("*/*.jpg"))

@@ -45,7 +45,13 @@ from tio_data.sources.transfer.plan import (
     ManualItem,
     Plan,
 )
-from tio_data.sources.transfer.s3 import BucketError, fetch_images, looks_complete_jpeg
+from tio_data.sources.transfer.s3 import (
+    ESTIMATED_IMAGE_BYTES,
+    BucketError,
+    ImageRequest,
+    fetch_images,
+    looks_complete_jpeg,
+)
 
 FETCH_LOCK = ".sources-fetch.lock"
 _SAVE_EVERY = 5.0  # seconds between lock-file saves while fetching
@@ -238,6 +244,18 @@ def _fetch_images(
         return Outcome(item, "failed", 0, f"cannot read the ids of the images: {exc}")
     if not found:
         return Outcome(item, "present", 0, "no record names an OpenImages image file")
+    missing_now = _missing_images(found, book)
+    need = int(missing_now * ESTIMATED_IMAGE_BYTES * _DISK_MARGIN)
+    free = shutil.disk_usage(root).free
+    if need > free:  # counted only now: the files naming them have just arrived
+        return Outcome(
+            item,
+            "failed",
+            0,
+            f"{missing_now:,} images to fetch, about {human_bytes(need)}, {human_bytes(free)} "
+            "free: free some space, or name fewer images (the openimages source's image_ids "
+            "option: TiO's subset is about 28K)",
+        )
     transferred, missing, failed = 0, 0, []
     for image_root, requests in sorted(found.items()):
 
@@ -269,6 +287,16 @@ def _fetch_images(
             detail += f" ({len(failed)} failed)" if len(failed) > 5 else ""
         return Outcome(item, "failed", transferred, detail)
     return Outcome(item, "fetched" if transferred else "present", transferred)
+
+
+def _missing_images(found: dict[Path, list[ImageRequest]], book: _Book) -> int:
+    """How many of the images are in no split's folder (whole, or unchanged since the lock)."""
+
+    def there(root: Path, req: ImageRequest) -> bool:
+        paths = (root / split / f"{req.image_id}.jpg" for split in req.splits)
+        return any(p.is_file() and book.verified_image(p) for p in paths)
+
+    return sum(not there(root, req) for root, reqs in found.items() for req in reqs)
 
 
 # --------------------------------------------------------------------------- the lock
