@@ -14,9 +14,12 @@ from pathlib import Path
 import pytest
 from cli_runs import trimmed_recipe
 
+from tio_data.io.files import sha256_file
 from tio_data.io.readers import iter_arrow_rows, saved_dataset_files
 from tio_data.pipeline import run_build
 from tio_data.pipeline.dry_plan import run_plan
+from tio_data.sources import lock as lockfile
+from tio_data.sources.lock import SourcesLock
 from tio_data.tools.validate import validate_build
 
 
@@ -39,6 +42,8 @@ def test_archives_unzipped_where_they_land_build_the_same_shards(
         (moved / "visdial" / "images" / name).rename(moved / "visdial" / name)
     (moved / "visdial" / "images").rmdir()
     (moved / "coco" / "train2014").rename(moved / "train2014")
+    rel = "visdial/visdial_1.0_val.json"
+    lock = lockfile.save(moved, SourcesLock().record(lockfile.entry_for(moved, rel, "local")))
     documented = run_build(recipe, demo_sources, tmp_path / "documented", progress=False)
     unzipped = run_build(recipe, moved, tmp_path / "unzipped", progress=False)
     assert documented.manifest["samples"] == unzipped.manifest["samples"] > 0
@@ -51,6 +56,9 @@ def test_archives_unzipped_where_they_land_build_the_same_shards(
     same = {f["documented"]: f["used"] for f in documented.manifest["image_folders"]}
     assert all(k == v for k, v in same.items()) and "coco/train2014" in same
     assert validate_build(tmp_path / "unzipped").ok
+    # the lock of the sources folder, by its sha256, beside the inputs
+    assert unzipped.manifest["sources_lock"]["sha256"] == sha256_file(lock)
+    assert documented.manifest["sources_lock"] is None
 
 
 def _save_to_disk(hub_copy: Path, dest: Path) -> Path:

@@ -28,13 +28,10 @@ LAYERS: tuple[tuple[str, ...], ...] = (
 )
 RANK = {name: i for i, layer in enumerate(LAYERS) for name in layer}
 
-# What the layer above the pipeline (tools, loaders, demo) may use of it: the stage
-# contracts (the shard parquet's schema, ShardStats) and, for the export, which writes a
-# folder as a build does, the output folder's rules and the work folder. Nothing else
-# (the stages, the executors) is theirs to reach.
-PIPELINE_FOR_TOOLS = frozenset(
-    {"tio_data.pipeline.stages", "tio_data.pipeline.outdir", "tio_data.pipeline.workdir"}
-)
+# What the layer above the pipeline (tools, loaders, demo) may use of it: only the export,
+# which writes a folder as a build does, uses the output folder's rules and the work
+# folder. The files a build writes are the outputs layer's (shard files, names, manifest).
+PIPELINE_FOR_TOOLS = frozenset({"tio_data.pipeline.outdir", "tio_data.pipeline.workdir"})
 
 
 @functools.cache
@@ -181,3 +178,30 @@ def test_the_check_sees_what_it_must() -> None:
     planted = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}
     assert cycles(planted) == [["a", "b", "c"]]
     assert a_cycle(planted, ["a", "b", "c"]) == ["a", "b", "c", "a"]
+
+
+def test_every_model_has_the_one_strict_base() -> None:
+    """One strict base (core/models.py): a model on plain BaseModel would drop a
+    misspelt key silently."""
+    offenders = []
+    for name, path in module_names().items():
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.ClassDef) and name != "tio_data.core.models":
+                bases = {b.id for b in node.bases if isinstance(b, ast.Name)}
+                bases |= {b.attr for b in node.bases if isinstance(b, ast.Attribute)}
+                if "BaseModel" in bases:
+                    offenders.append(f"{name}.{node.name}")
+    assert not offenders, f"models on BaseModel, not core.models.StrictModel: {offenders}"
+
+
+def test_pipeline_functions_read_as_their_steps() -> None:
+    """No function of the pipeline over about 60 lines: a stage body is its steps."""
+    long = []
+    for name, path in module_names().items():
+        if name.startswith("tio_data.pipeline"):
+            for node in ast.walk(ast.parse(path.read_text(), str(path))):
+                if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                    lines = (node.end_lineno or node.lineno) - node.lineno + 1
+                    if lines > 64:
+                        long.append(f"{name}.{node.name}: {lines} lines")
+    assert not long, long

@@ -8,19 +8,19 @@ from typing import Literal
 
 from pydantic import Field
 
-from tio_data.config.recipe import _Strict
+from tio_data.core.models import FrozenModel
 
 Level = Literal["error", "warning", "info"]
 
 
-class Finding(_Strict):
+class Finding(FrozenModel):
     level: Level
     path: str | None = Field(description="relative to the sources folder")
     problem: str
     fix: str | None = None
 
 
-class FileCheck(_Strict):
+class FileCheck(FrozenModel):
     path: str = Field(description="relative to the sources folder")
     role: Literal["records", "side", "archive"]
     entry: str | None = Field(description="the catalog entry providing it, if any")
@@ -30,7 +30,7 @@ class FileCheck(_Strict):
     published_sha256: str | None
 
 
-class SourceCheck(_Strict):
+class SourceCheck(FrozenModel):
     source: str = Field(description="the recipe's name")
     adapter: str
     catalog_source: str | None
@@ -47,7 +47,7 @@ class SourceCheck(_Strict):
     ok: bool
 
 
-class CheckReport(_Strict):
+class CheckReport(FrozenModel):
     """``tio-data sources check --json``."""
 
     recipe: str

@@ -18,7 +18,7 @@ from typing import Literal
 from pydantic import Field, ValidationError
 
 from tio_data import __version__
-from tio_data.config.recipe import _Strict
+from tio_data.core.models import FrozenModel
 from tio_data.errors import TioDataError
 from tio_data.io.files import atomic_write_text, sha256_file
 from tio_data.io.safe_io import FileTooLargeError, NotRegularFileError, read_regular
@@ -31,7 +31,7 @@ class LockError(TioDataError, ValueError):
     """A lock file that cannot be read; the message names it."""
 
 
-class LockEntry(_Strict):
+class LockEntry(FrozenModel):
     path: str = Field(description="relative to the sources folder, POSIX separators")
     origin: str = Field(description="where it came from: a URL, hf://..., s3://..., or 'local'")
     bytes: int = Field(ge=0)
@@ -42,7 +42,7 @@ class LockEntry(_Strict):
     entry: str | None = Field(default=None, description="the catalog entry id, if any")
 
 
-class SourcesLock(_Strict):
+class SourcesLock(FrozenModel):
     """The lock file (``schemas/sources_lock.schema.json``); ``files`` sorted by path."""
 
     version: Literal[1] = 1
