@@ -316,3 +316,17 @@ def test_the_images_are_checked_against_the_disk_once_counted(
     assert [o.item.entry for o in report.failed] == ["openimages/images"]
     assert "images to fetch" in report.failed[0].detail and "image_ids" in report.failed[0].detail
     assert not list((to / "openimages").glob("*/*.jpg"))
+
+
+def test_an_archive_unzipped_where_it_lands_is_not_fetched_again(tmp_path: Path, packed: Packed):
+    """``visdial/VisualDialog_val2018/`` beside ``visdial/images/``, ``train2014/`` at the
+    sources root: read there by the adapters, so done."""
+    urls = {e: [f"http://127.0.0.1:9/{e}"] for e in packed.files}
+    cat = load_catalog(catalog_file(tmp_path / "c.yaml", urls, packed, invig_revision="0" * 40))
+    to = tmp_path / "s"
+    (to / "visdial" / "VisualDialog_val2018").mkdir(parents=True)
+    (to / "train2014").mkdir()
+    plan = make_plan(load_recipe(resolve_recipe_path("full")), to, cat, only=["visdial"])
+    done = {i.entry: i.done for i in plan.items}
+    assert done["visdial/VisualDialog_val2018.zip"] and done["coco/train2014.zip"]
+    assert not done["visdial/VisualDialog_test2018.zip"] and not done["coco/val2014.zip"]

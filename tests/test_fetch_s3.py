@@ -136,3 +136,20 @@ def test_a_missing_key_falls_back_to_the_other_splits(demo: Path, bucket: str, t
     report = fetch_images(requests, tmp_path, BucketSpec(endpoint=bucket), workers=2)
     assert [(f.image_id, f.split) for f in report.fetched] == [(image_id, split)]
     assert report.missing == [ImageRequest("f" * 16, ("train",))]
+
+
+def test_unreadable_files_name_no_image_and_raise_nothing(demo: Path, tmp_path: Path):
+    """A box CSV without ImageID, a cut gzip: the build reports them; the ids of the
+    readable files are still found."""
+    shutil.copytree(
+        demo / "openimages", tmp_path / "openimages", ignore=shutil.ignore_patterns("*.jpg")
+    )
+    (tmp_path / "openimages" / "test-annotations-bbox.csv").write_text("Nope,Columns\n1,2\n")
+    (tmp_path / "invig").mkdir()
+    raw = (demo / "variants" / "invig-raw" / "train.jsonl").read_bytes()
+    import gzip
+
+    (tmp_path / "invig" / "train.jsonl.gz").write_bytes(gzip.compress(raw)[:-40])
+    found = requests_from_tree(tmp_path, SOURCES)[tmp_path / "openimages"]
+    splits = {r.splits[0] for r in found}
+    assert "train" in splits and "validation" in splits

@@ -206,7 +206,7 @@ def _fetch_http(
     book.record(item.dest, origin, got.sha256, item.entry)
     if item.extract_to is not None:
         limits = ExtractLimits()
-        if item.file.size is not None:  # a bomb cannot hide behind a big published size
+        if item.file.size is not None:  # a big published archive may need more than the cap
             limits = ExtractLimits(max_total_bytes=max(limits.max_total_bytes, item.file.size * 4))
         extract(item.file.dest, root / item.extract_to, limits=limits, archive_sha256=got.sha256)
         if not keep_archives:
@@ -223,10 +223,12 @@ def _fetch_hub(
     transferred = 0
     base = sum(f.size or 0 for f in item.files)
     done_before = 0
+    started = time.monotonic()
     for f in item.files:
 
         def progress(path: str, done: int, total: int | None, before: int = done_before) -> None:
-            events.progress(item, before + done, base or None, 0.0)
+            rate = (before + done) / max(time.monotonic() - started, 1e-6)
+            events.progress(item, before + done, base or None, rate)
 
         got = fetch_file(item.repo, f, endpoint=endpoint, progress=progress)
         book.record(_rel(got.dest, root), got.origin, got.sha256, item.entry)

@@ -75,7 +75,15 @@ def _openimages(adapter: OpenImagesAdapter) -> Iterator[tuple[str, tuple[str, ..
 def _csv_ids(path: Path) -> list[str]:
     """The distinct ImageIDs of a box CSV (its first column by name), as the adapter
     normalizes them; malformed ones skipped."""
-    frame = (
+    try:
+        frame = _csv_id_frame(path)
+    except (pl.exceptions.PolarsError, OSError):
+        return []  # unreadable or without an ImageID column: the build reports the file
+    return sorted(i for i in frame["ImageID"].to_list() if i and _is_id(i))
+
+
+def _csv_id_frame(path: Path) -> pl.DataFrame:
+    return (
         pl.scan_csv(
             path,
             has_header=True,
@@ -88,7 +96,6 @@ def _csv_ids(path: Path) -> list[str]:
         .unique()
         .collect()
     )
-    return sorted(i for i in frame["ImageID"].to_list() if i and _is_id(i))
 
 
 def _invig(root: Path) -> Iterator[tuple[str, tuple[str, ...]]]:
@@ -111,7 +118,10 @@ def _invig_parquet(path: Path) -> Iterator[tuple[str, tuple[str, ...]]]:
         return  # unreadable: the build reports it
     if "image_path" not in columns:
         return
-    table = pq.read_table(path, columns=["image_path"])
+    try:
+        table = pq.read_table(path, columns=["image_path"])
+    except (pa.ArrowException, OSError):
+        return
     for value in table.column("image_path").to_pylist():
         if not isinstance(value, str):
             continue
@@ -123,15 +133,18 @@ def _invig_parquet(path: Path) -> Iterator[tuple[str, tuple[str, ...]]]:
 
 def _raw_file_names(path: Path) -> Iterator[str]:
     opener = gzip.open if path.name.endswith(".gz") else open
-    with opener(path, "rt", encoding="utf-8", errors="replace") as fh:
-        for line in fh:
-            try:
-                record = json.loads(line)
-            except ValueError:
-                continue
-            name = record.get("filename") if isinstance(record, dict) else None
-            if isinstance(name, str):
-                yield name
+    try:
+        with opener(path, "rt", encoding="utf-8", errors="replace") as fh:
+            for line in fh:
+                try:
+                    record = json.loads(line)
+                except ValueError:
+                    continue
+                name = record.get("filename") if isinstance(record, dict) else None
+                if isinstance(name, str):
+                    yield name
+    except (OSError, EOFError):  # a cut gzip: the names read so far; the build reports it
+        return
 
 
 def _split_of(path: Path) -> str:

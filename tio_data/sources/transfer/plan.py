@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from tio_data.adapters import get_adapter
+from tio_data.adapters.base import ARCHIVE_FOLDERS
 from tio_data.config.recipe import Recipe, SourceSpec
 from tio_data.errors import TioDataError
 from tio_data.sources import lock as lockfile
@@ -275,7 +276,7 @@ def _http_item(
             not dest.exists()
             and not file.partial.exists()
             and not staging.exists()
-            and all((root / p).exists() for p in w.provides)
+            and all(_provided(root, p) for p in w.provides)
         )
         if dest.exists() and _locked(book, root, w.dest, e):
             left = 0
@@ -298,6 +299,18 @@ def _http_item(
         disk_bytes=0 if done else size,
         done=done,
         file=file,
+    )
+
+
+def _provided(root: Path, rel: str) -> bool:
+    """``rel`` is there, or (an official archive folder) where unzipping it puts it and
+    the adapters read it too: beside its documented parent, or at the sources root."""
+    path = root / rel
+    if path.exists():
+        return True
+    name = path.name
+    return name in ARCHIVE_FOLDERS and (
+        (path.parent.parent / name).is_dir() or (root / name).is_dir()
     )
 
 
