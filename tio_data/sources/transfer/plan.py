@@ -254,7 +254,7 @@ def _item(
         bytes=None,
         disk_bytes=e.size_hint,
         done=done,
-        note="by hand: " + origin.instruction,
+        note=origin.instruction,
         instruction=origin.instruction,
         url=origin.url,
     )
