@@ -61,8 +61,11 @@ def test_a_sha256_other_than_the_listing_is_refused(hub: HubServer, tmp_path: Pa
     repo = HubRepo("jxu124/guesswhat", commit, tmp_path / "gw")
     path = "data/validation-00000-of-00001.parquet"
     wrong = HubFile(path, len(FILES[path]), "0" * 64)
-    with pytest.raises(HubError, match=r"sha256 mismatch: expected 0{64}, got "):
+    with pytest.raises(HubError, match=r"sha256 mismatch: expected 0{64}, got .*removed"):
         fetch_file(repo, wrong, endpoint=hub.url)
+    assert not (tmp_path / "gw" / path).exists()  # never left in place
+    right = HubFile(path, len(FILES[path]), hashlib.sha256(FILES[path]).hexdigest())
+    assert fetch_file(repo, right, endpoint=hub.url).transferred == len(FILES[path])
 
 
 def test_a_branch_is_not_a_pinned_revision(hub: HubServer, tmp_path: Path):

@@ -143,15 +143,17 @@ def fetch_file(
     path = Path(str(got))
     size = path.stat().st_size
     if file.size is not None and size != file.size:
+        path.unlink()  # not the published file: never left in place (a rerun fetches it)
         raise HubError(
             f"hub {repo.repo}@{repo.revision}/{file.path}: {size} bytes, the hub lists "
-            f"{file.size}: remove {path} and fetch again"
+            f"{file.size} (the file was removed)"
         )
     sha = sha256_file(path)
     if file.sha256 is not None and sha != file.sha256:
+        path.unlink()
         raise HubError(
             f"hub {repo.repo}@{repo.revision}/{file.path}: sha256 mismatch: expected "
-            f"{file.sha256}, got {sha}: remove {path} and fetch again"
+            f"{file.sha256}, got {sha} (the file was removed)"
         )
     fresh = before is None or before != size
     return HubFetched(repo.repo, repo.revision, file.path, path, size, sha, size if fresh else 0)
