@@ -276,6 +276,7 @@ def test_only_names_sources_of_the_recipe(tmp_path: Path):
         make_plan(recipe, tmp_path, load_catalog(), only=["nope"])
 
 
+@pytest.mark.slow
 def test_a_dry_run_prints_the_plan_and_fetches_nothing(
     tmp_path: Path, packed: Packed, server: FileServer
 ):
