@@ -1,2 +1,4 @@
-"""Getting the sources: the catalog of where each is published, the lock of what landed
-on disk, and the transfer layer that fetches them (``tio-data sources list|check|fetch``)."""
+"""Getting the sources: where each is published (``catalog``), what landed on disk
+(``lock``), whether a tree is complete and laid out as the adapters read it (``check``),
+what a recipe needs (``listing``). ``tio-data sources fetch`` (``transfer/``) writes its
+files through ``lock``."""
