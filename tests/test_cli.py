@@ -40,6 +40,10 @@ HELP_COMMANDS = [
     ["export"],
     ["fiftyone"],
     ["inspect"],
+    ["sources"],
+    ["sources", "list"],
+    ["sources", "check"],
+    ["sources", "fetch"],
 ]
 
 

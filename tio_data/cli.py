@@ -9,6 +9,7 @@ import shutil
 import sys
 import time
 from collections.abc import Callable
+from contextlib import nullcontext
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, Literal, TypeVar
 
@@ -37,6 +38,13 @@ schema_app = typer.Typer(
     no_args_is_help=True,
 )
 app.add_typer(schema_app, name="schema")
+sources_app = typer.Typer(
+    help="Getting the sources: what a recipe needs (list), whether a tree is complete and "
+    "laid out as the adapters read it (check), fetching it (fetch).\n\n"
+    "Example: tio-data sources check --recipe full --sources /data",
+    no_args_is_help=True,
+)
+app.add_typer(sources_app, name="sources")
 # Piped or captured output gets a wide console: 80 columns would fold task names.
 console = Console(width=None if sys.stdout.isatty() else 160)
 err_console = Console(stderr=True, soft_wrap=True)
@@ -852,6 +860,351 @@ def export_command(
         f"{m['samples']} samples in {len(m['shards'])} shards → {dest}: {b['boxes']} boxes in "
         f"{m['box_format']['name']} ({b['from_target_box']} from the exact target box, "
         f"{b['from_tokens']} decoded from TiO's tokens)",
+        highlight=False,
+    )
+
+
+# ---------------------------------------------------------------- tio-data sources ...
+
+CatalogOption = Annotated[
+    Path | None,
+    typer.Option(
+        "--catalog",
+        help="A catalog file (YAML, schemas/catalog.schema.json) merged onto the bundled one "
+        "by id: mirrors, internal caches, moved hosts, pinned revisions.",
+    ),
+]
+
+
+@sources_app.command("fetch")
+def sources_fetch(
+    recipe: RecipeOption,
+    to: Annotated[Path, typer.Option(help="The sources folder to fill (a build's --sources).")],
+    only: Annotated[
+        list[str] | None, typer.Option(help="Only this recipe source (repeatable).")
+    ] = None,
+    dry_run: Annotated[
+        bool, typer.Option("--dry-run", help="Print the plan (what, from where, bytes) only.")
+    ] = False,
+    workers: Annotated[int, typer.Option(min=1, help="Transfers at a time.")] = 4,
+    hub_endpoint: Annotated[
+        str | None,
+        typer.Option(help="A hub mirror (default: huggingface_hub's, HF_ENDPOINT if set)."),
+    ] = None,
+    s3_endpoint: Annotated[
+        str | None, typer.Option(help="An S3 endpoint serving the OpenImages bucket (a mirror).")
+    ] = None,
+    catalog: CatalogOption = None,
+    keep_archives: Annotated[
+        bool, typer.Option(help="Keep each archive beside what it extracted.")
+    ] = False,
+) -> None:
+    """Fetch what a recipe needs into a sources folder, laid out as the adapters read it.
+
+    HTTP files resume after a kill (Range), retry with backoff (429 Retry-After honoured),
+    fall back to mirrors and are checked against the published size and sha256; archives
+    are extracted safely; hub files come at a pinned commit; OpenImages images only those
+    the records name, from the public bucket. Every file is recorded in
+    DIR/sources.lock.json. Manual sources print what to do.
+
+    Example: tio-data sources fetch --recipe full --to /data --dry-run
+    Example: tio-data sources fetch --recipe ivg --to /data --only invig --workers 8
+    """
+    from tio_data.config.recipe import load_recipe
+    from tio_data.sources.catalog import load_catalog
+    from tio_data.sources.transfer.fetch import LineEvents, check_disk, human_bytes, run_plan
+    from tio_data.sources.transfer.plan import make_plan
+
+    def planned():  # type: ignore[no-untyped-def]
+        return make_plan(
+            load_recipe(recipe),
+            to,
+            load_catalog(catalog),
+            only=only,
+            hub_endpoint=hub_endpoint,
+            s3_endpoint=s3_endpoint,
+            keep_archives=keep_archives,
+        )
+
+    plan = _run(planned)
+    _print_fetch_plan(plan)
+    if dry_run:
+        need, free = _run(lambda: check_disk(plan))
+        console.print(
+            f"dry run: {len(plan.todo)} item(s) to fetch, {human_bytes(plan.download_bytes)} "
+            f"to transfer, {human_bytes(need)} of disk needed, {human_bytes(free)} free",
+            highlight=False,
+        )
+        return
+    bar = _FetchBar() if sys.stderr.isatty() else None
+    events = bar or LineEvents(lambda t: console.print(plain(t), highlight=False))
+    with bar or nullcontext():
+        report = _run(
+            lambda: run_plan(
+                plan,
+                workers=workers,
+                events=events,
+                hub_endpoint=hub_endpoint,
+                keep_archives=keep_archives,
+            )
+        )
+    fetched = sum(o.status == "fetched" for o in report.outcomes)
+    present = sum(o.status == "present" for o in report.outcomes)
+    console.print(
+        f"{fetched} item(s) fetched, {present} already there; "
+        f"{report.transferred:,} bytes transferred into {plain(to)}",
+        highlight=False,
+    )
+    for o in report.outcomes:
+        if o.status == "manual":
+            console.print(f"by hand: {plain(o.item.dest)}: {plain(o.detail)}", highlight=False)
+    if report.failed or report.lock_problem:  # one line, each reason; a rerun resumes
+        failed = [f"{o.item.dest}: {o.detail}" for o in report.failed]
+        failed += [report.lock_problem] if report.lock_problem else []
+        print_error(
+            f"{len(report.failed)} item(s) not fetched (rerun to resume): " + "; ".join(failed)
+        )
+        raise typer.Exit(2)
+    console.print(f"next: tio-data sources check --recipe {plain(recipe)} --sources {plain(to)}")
+
+
+def _print_fetch_plan(plan: Any) -> None:
+    from tio_data.sources.transfer.fetch import human_bytes
+
+    table = Table(title=f"fetch plan into {plain(plan.root)}", show_lines=False)
+    for col in ("to", "for", "from", "bytes", "state"):
+        table.add_column(col, overflow="fold")
+    for item in plan.items:
+        size = "?" if item.bytes is None else human_bytes(item.bytes)
+        manual = hasattr(item, "instruction")
+        state = "done" if item.done else ("by hand" if manual else "to fetch")
+        table.add_row(
+            plain(item.dest),
+            plain(", ".join(item.sources)),
+            plain(item.origin),
+            size,
+            state + (f" ({plain(item.note)})" if item.note and not item.done else ""),
+        )
+    console.print(table)
+    if plan.not_in_catalog:
+        console.print(
+            "not in the catalog (nothing fetched): " + plain(", ".join(plan.not_in_catalog))
+        )
+
+
+class _FetchBar:
+    """A rich progress bar per item, on stderr (a terminal)."""
+
+    def __init__(self) -> None:
+        from rich.progress import (
+            BarColumn,
+            DownloadColumn,
+            Progress,
+            TextColumn,
+            TransferSpeedColumn,
+        )
+
+        self.bar = Progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            DownloadColumn(),
+            TransferSpeedColumn(),
+            console=err_console,
+            transient=False,
+        )
+        self.tasks: dict[str, Any] = {}
+
+    def __enter__(self) -> _FetchBar:
+        self.bar.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.bar.stop()
+
+    def begin(self, item: Any) -> None:
+        if not item.done:
+            self.tasks[item.dest] = self.bar.add_task(plain(item.dest), total=item.bytes)
+
+    def progress(self, item: Any, done: int, total: int | None, rate: float) -> None:
+        task = self.tasks.get(item.dest)
+        if task is not None:
+            label = plain(item.dest)
+            if hasattr(item, "image_specs"):  # counted in images, not bytes
+                label += f": {done:,}/{total or '?'} images"
+            self.bar.update(task, completed=done, total=total, description=label)
+
+    def end(self, outcome: Any) -> None:
+        task = self.tasks.get(outcome.item.dest)
+        if task is not None:
+            total = self.bar.tasks[task].total
+            self.bar.update(task, completed=total or self.bar.tasks[task].completed)
+        if outcome.status == "failed":
+            self.bar.console.print(
+                f"[red]failed[/] {plain(outcome.item.dest)}: {plain(outcome.detail)}"
+            )
+
+
+def _catalog(path: Path | None) -> Any:
+    from tio_data.sources.catalog import load_catalog
+
+    return _run(lambda: load_catalog(path))
+
+
+@sources_app.command("list")
+def sources_list(
+    recipe: Annotated[
+        Path | None,
+        typer.Option(
+            help="Recipe YAML or a bundled recipe's name; default: every source of the catalog.",
+            callback=lambda v: None if v is None else _recipe_path(v),
+        ),
+    ] = None,
+    catalog: CatalogOption = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the listing as JSON.")] = False,
+) -> None:
+    """What a recipe needs, per source: files, where each is published, sizes, the total
+    download and the disk after extraction, licences, and which parts need a manual step.
+
+    Example: tio-data sources list --recipe full
+    """
+    from tio_data.config.recipe import load_recipe
+    from tio_data.sources.listing import human_bytes, list_sources
+
+    cat = _catalog(catalog)
+    loaded = None if recipe is None else _run(lambda: load_recipe(recipe))
+    listing = list_sources(cat, loaded)
+    if as_json:
+        typer.echo(listing.model_dump_json(indent=2))
+        return
+    table = Table(title=f"sources of {listing.recipe or 'the catalog'}", show_lines=True)
+    for column in ("source", "layout", "files (where they go: size, from)", "licence"):
+        table.add_column(column)
+    for src in listing.sources:
+        lines = [
+            f"{f.path}: {human_bytes(f.bytes or f.approx_bytes)}"
+            f"{' (manual)' if f.manual else ''}, {f.origin}"
+            for f in src.files
+        ]
+        if src.images:
+            lines.append("images: " + ", ".join(src.images))
+        table.add_row(
+            plain(src.source),
+            plain(src.layout or "?"),
+            plain("\n".join(lines) or (src.notes or "")),
+            plain(src.licence or "?"),
+        )
+    console.print(table)
+    for image in listing.images:
+        console.print(
+            f"images {plain(image.id)} -> {plain(', '.join(image.provides))}: "
+            f"{human_bytes(image.bytes or image.approx_bytes)}, {plain(image.origin)}",
+            highlight=False,
+        )
+    console.print(
+        f"download {human_bytes(listing.download_bytes)}, disk after extraction "
+        f"{human_bytes(listing.disk_bytes)} (peak {human_bytes(listing.peak_disk_bytes)} "
+        f"while extracting); size unknown: {plain(', '.join(listing.unknown_sizes) or 'none')}",
+        highlight=False,
+    )
+    for step in listing.manual_steps:
+        console.print(f"[yellow]manual:[/] {plain(step)}", highlight=False)
+
+
+@sources_app.command("check")
+def sources_check(
+    recipe: RecipeOption,
+    sources: SourcesOption,
+    catalog: CatalogOption = None,
+    as_json: Annotated[
+        bool,
+        typer.Option(
+            "--json", help="Print the report as JSON (schemas/sources_check.schema.json)."
+        ),
+    ] = False,
+    deep: Annotated[
+        bool,
+        typer.Option(
+            help="Hash every file (against the catalog and sources.lock.json) and read every "
+            "record, checking every referenced image exists (minutes on a full tree)."
+        ),
+    ] = False,
+    strict: Annotated[
+        bool,
+        typer.Option(
+            help="A file that differs from the published one (size, sha256) or from the lock "
+            "is an error, not a warning."
+        ),
+    ] = False,
+    write_lock: Annotated[
+        bool,
+        typer.Option(
+            help="Record every file checked whole in SOURCES/sources.lock.json (hashing it), "
+            "so that a later check sees any change."
+        ),
+    ] = False,
+) -> None:
+    """Whether a sources tree is complete and laid out as the recipe's adapters read it:
+    per source the layout found, each file present and whole, sizes against the catalog,
+    the lock, a sample of records and their images; every problem with its fix. Exit 0
+    when a build can run, 1 with the list of what is missing or unreadable.
+
+    Example: tio-data sources check --recipe full --sources /data --deep
+    """
+    from tio_data.config.recipe import load_recipe
+    from tio_data.sources.check import check_sources
+
+    cat = _catalog(catalog)
+    loaded = _run(lambda: load_recipe(recipe))
+    report = _run(
+        lambda: check_sources(
+            loaded,
+            sources,
+            cat,
+            deep=deep,
+            strict=strict,
+            recipe_name=str(recipe),
+            record_lock=write_lock,
+        )
+    )
+    if as_json:
+        typer.echo(report.model_dump_json(indent=2))
+    else:
+        print_sources_check(report)
+    if not report.ok:
+        raise typer.Exit(1)
+
+
+_MARK = {"error": "[red]✗[/]", "warning": "[yellow]![/]", "info": "[blue]·[/]"}
+
+
+def _print_finding(f: Any, indent: str) -> None:
+    where = f"{plain(f.path)}: " if f.path and not f.problem.startswith(f"found {f.path}") else ""
+    console.print(f"{indent}{_MARK[f.level]} {where}{plain(f.problem)}", highlight=False)
+    if f.fix:
+        console.print(f"{indent}    fix: {plain(f.fix)}", highlight=False)
+
+
+def print_sources_check(report: Any) -> None:
+    for src in report.sources:
+        mark = "[green]✓[/]" if src.ok else "[red]✗[/]"
+        sample = (
+            f"images {src.images_found}/{src.images_sampled} of "
+            f"{'all' if report.deep else 'a sample of'} {src.records_sampled} records"
+        )
+        layout = ", ".join(src.layouts) or "none found"
+        console.print(
+            f"{mark} {plain(src.source)} ({plain(src.folder)}): layout {plain(layout)}, "
+            f"{len(src.files)} files, {sample}",
+            highlight=False,
+        )
+        for f in src.findings:
+            _print_finding(f, "    ")
+    for f in report.findings:
+        _print_finding(f, "")
+    verdict = "[green]a build can run[/]" if report.ok else "[bold red]a build cannot run[/]"
+    console.print(
+        f"{verdict}: {report.errors} error(s), {report.warnings} warning(s) in "
+        f"{plain(report.sources_root)}",
         highlight=False,
     )
 

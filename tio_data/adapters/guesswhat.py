@@ -12,6 +12,7 @@ from typing import Any
 
 from tio_data.adapters import register
 from tio_data.adapters.base import (
+    COCO_FOLDERS,
     JSON_LINES_PART_MIB,
     SPLIT_ALIASES,
     Adapter,
@@ -81,6 +82,7 @@ class GuessWhatAdapter(Adapter):
         cites_images=(COCO,),
     )
     default_images = "coco"
+    archive_names = COCO_FOLDERS
 
     @classmethod
     def option_defaults(cls) -> dict[str, Any]:
@@ -106,6 +108,9 @@ class GuessWhatAdapter(Adapter):
             m = _PARQUET_RE.match(path.name)
             if m:
                 files.append(InputFile(SPLIT_ALIASES[m.group(1)], path, self.rel(path), "hub"))
+        for split, path in self.saved_dataset():  # the hub copy as save_to_disk wrote it
+            if split in SPLIT_ALIASES:
+                files.append(InputFile(SPLIT_ALIASES[split], path, self.rel(path), "hub"))
         if not files:
             raise SourceNotFoundError(
                 f"source {self.source!r}: no GuessWhat?! files in {self.root} (expected "

@@ -22,6 +22,7 @@ from typing import Any, BinaryIO, ClassVar
 
 from tio_data.adapters import register
 from tio_data.adapters.base import (
+    COCO_FOLDERS,
     SPLIT_ALIASES,
     Adapter,
     ImagePeek,
@@ -529,6 +530,7 @@ class RefCocoAdapter(Adapter):
         },
     )
     default_images = "coco"
+    archive_names = COCO_FOLDERS
 
     @classmethod
     def option_defaults(cls) -> dict[str, Any]:
@@ -544,6 +546,11 @@ class RefCocoAdapter(Adapter):
         }
         parquet = sorted(self.root.glob("*.parquet")) + sorted(self.root.glob("data/*.parquet"))
         hub = [InputFile(_hub_split(p), p, self.rel(p), HUB) for p in parquet]
+        hub += [  # the hub copy as save_to_disk wrote it: the split is its folder's name
+            InputFile(REF_SPLITS[split], p, self.rel(p), HUB)
+            for split, p in self.saved_dataset()
+            if split in REF_SPLITS
+        ]
         if not refs and not hub:
             raise SourceNotFoundError(
                 f"source {self.source!r}: no RefCOCO files in {self.root} (expected refs(unc).p, "

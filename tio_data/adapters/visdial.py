@@ -17,6 +17,7 @@ from typing import Any
 from tio_data.adapters import register
 from tio_data.adapters.base import (
     SPLIT_ALIASES,
+    VISDIAL_FOLDERS,
     Adapter,
     ImagePeek,
     InputFile,
@@ -147,6 +148,7 @@ class VisDialAdapter(Adapter):
         cites_images=(COCO,),
     )
     default_images = "coco"  # the train images; val/test images: option own_images
+    archive_names = frozenset(_COCO_FOLDERS) | VISDIAL_FOLDERS
 
     @classmethod
     def option_defaults(cls) -> dict[str, Any]:
@@ -154,6 +156,15 @@ class VisDialAdapter(Adapter):
         # folder: {own_images}/VisualDialog_val2018/VisualDialog_val2018_%012d.jpg.
         # part_mib: a scan task per this many MiB of a document (each parses it whole)
         return {"own_images": "images", "part_mib": 64}
+
+    def documented_bases(self) -> tuple[tuple[Path, frozenset[str]], ...]:
+        coco = frozenset(_COCO_FOLDERS)
+        return ((self.image_root, coco), (self.own_image_root, VISDIAL_FOLDERS))
+
+    def folder_fallbacks(self, name: str) -> tuple[Path, ...]:
+        """VisDial's own image zips unzipped at the source folder (where the JSON files
+        are): ``visdial/VisualDialog_val2018/``."""
+        return (self.root,) if name in VISDIAL_FOLDERS else (self.sources_root,)
 
     @property
     def own_image_root(self) -> Path:
@@ -183,11 +194,14 @@ class VisDialAdapter(Adapter):
             )
         if any(f.split == "train" for f in files):
             self._require_image_root()
-        if any(f.split != "train" for f in files) and not self.own_image_root.is_dir():
+        own = [self.folder_base(n, self.own_image_root) / n for n in _OWN_IMAGE_FOLDERS.values()]
+        found = self.own_image_root.is_dir() or any(p.is_dir() for p in own)
+        if any(f.split != "train" for f in files) and not found:
             raise SourceNotFoundError(
                 f"source {self.source!r}: folder of VisDial's own val/test images not found: "
                 f"{self.own_image_root} (option own_images, relative to {self.root}; it "
-                "holds VisualDialog_val2018/ and VisualDialog_test2018/)"
+                "holds VisualDialog_val2018/ and VisualDialog_test2018/; unzipped at "
+                f"{self.root} they are read there as well)"
             )
         return files
 

@@ -45,6 +45,24 @@ class InputInfo(InputFacts):
     )
 
 
+class ImageFolderInfo(StrictModel):
+    """An official archive's image folder a source's records are read from: where the
+    README puts it and where the build found it (the same, or where unzipping the archive
+    put it: ``visdial/VisualDialog_val2018`` for ``visdial/images/VisualDialog_val2018``)."""
+
+    source: str
+    documented: str = Field(description="relative to the sources root")
+    used: str = Field(description="relative to the sources root")
+
+
+class SourcesLockInfo(StrictModel):
+    """The sources folder's ``sources.lock.json`` when it has one (``tio-data sources``)."""
+
+    file: str = Field(description="relative to the sources root")
+    bytes: int
+    sha256: str
+
+
 class SourceRecords(StrictModel):
     """Every record read is exactly one of: used, not drawn, excluded, rejected."""
 
@@ -196,6 +214,13 @@ class Manifest(StrictModel):
     recipe: RecipeInfo
     seed: int
     inputs: list[InputInfo]
+    image_folders: list[ImageFolderInfo] = Field(
+        default_factory=list,
+        description="the official archives' image folders read, documented and used place",
+    )
+    sources_lock: SourcesLockInfo | None = Field(
+        default=None, description="the sources folder's sources.lock.json, null when none"
+    )
     sources: dict[str, SourceRecords]
     exclusion: Exclusion
     mixing: list[MixingEntry]

@@ -30,6 +30,7 @@ from tio_data.pipeline.plan import EmptyTrainingSplitError
 from tio_data.pipeline.scan import first_task_of_its_file, scan_paths
 from tio_data.pipeline.stages import PlanSummary, ScanStats, read_stage
 from tio_data.pipeline.workdir import task_rejects
+from tio_data.sources.lock import LOCK_NAME
 
 
 class AccountingError(RuntimeError):
@@ -297,6 +298,25 @@ def _splits(
     return splits
 
 
+def _image_folders(ctx: BuildContext) -> list[dict[str, str]]:
+    """Each official archive folder read, where documented and where found (a download
+    unzipped where it lands is read there: the manifest says so)."""
+    return [
+        {"source": source, "documented": documented, "used": used}
+        for source in sorted(ctx.recipe.sources)
+        for documented, used in ctx.adapter(source).archive_folders()
+    ]
+
+
+def _sources_lock(ctx: BuildContext) -> dict[str, Any] | None:
+    """The sources folder's ``sources.lock.json`` (what was fetched or checked there),
+    by its sha256, beside the inputs: None when there is none."""
+    path = ctx.sources_root / LOCK_NAME
+    if not path.is_file():
+        return None
+    return {"file": LOCK_NAME, "bytes": path.stat().st_size, "sha256": sha256_file(path)}
+
+
 def _manifest(
     ctx: BuildContext,
     plan: PlanSummary,
@@ -332,6 +352,8 @@ def _manifest(
         },
         "seed": ctx.recipe.seed,
         "inputs": scan.inputs,
+        "image_folders": _image_folders(ctx),
+        "sources_lock": _sources_lock(ctx),
         "sources": records,
         "exclusion": {
             **plan.exclusion.model_dump(mode="json"),
