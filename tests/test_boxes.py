@@ -579,6 +579,56 @@ def test_huge_integer_is_malformed_not_overflow() -> None:
     assert _code((0, 0, 10**300, 10)) == "box_outside_image"  # fits in a float
 
 
+def _verdict(fn, box):  # type: ignore[no-untyped-def]
+    try:
+        return ("ok", fn(box, "box"))
+    except BoxError as err:
+        return (err.code, str(err))
+
+
+_COORDINATE = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.integers(),
+    st.integers(min_value=-(10**400), max_value=10**400),  # beyond the float range too
+    st.booleans(),
+    st.floats(width=32).map(np.float32),
+    st.integers(-(2**63), 2**63 - 1).map(np.int64),
+    st.booleans().map(np.bool_),
+    st.sampled_from([None, "1.5", b"2", 3j, [1.0]]),
+)
+
+
+@SETTINGS
+@given(st.lists(_COORDINATE, min_size=3, max_size=5), st.sampled_from([list, tuple]))
+def test_fast_coordinate_path_gives_the_checked_paths_verdicts(values, kind) -> None:  # type: ignore[no-untyped-def]
+    """``_four``'s fast path (plain floats and ints in a list or tuple) and the checked path
+    agree on every input: the same floats, or the same reason and message."""
+    from tio_data.core.boxes import _four, _four_checked
+
+    box = kind(values)
+    fast, checked = _verdict(_four, box), _verdict(_four_checked, box)
+    if fast[0] == "ok" and checked[0] == "ok":
+        assert [math.isnan(v) for v in fast[1]] == [math.isnan(v) for v in checked[1]]
+        assert [v for v in fast[1] if v == v] == [v for v in checked[1] if v == v]
+        assert all(type(v) is float for v in fast[1])
+    else:
+        assert fast == checked
+
+
+def test_fast_coordinate_path_edge_cases() -> None:
+    from tio_data.core.boxes import _four, _four_checked
+
+    for box in (
+        [0, 0, 10**400, 10],  # OverflowError: the checked path's message
+        (True, 1.0, 2.0, 3.0),
+        [float("nan"), 1, 2, 3],
+        [2**63, 2**64, -(2**70), 1],
+        (1.0, 2.0, 3.0),
+    ):
+        fast, checked = _verdict(_four, box), _verdict(_four_checked, box)
+        assert repr(fast) == repr(checked)
+
+
 def test_inf_and_nan_stay_box_nan() -> None:
     assert _code((0, 0, float("inf"), 10)) == "box_nan"
     assert _code((np.float64("nan"), 0, 10, 10)) == "box_nan"

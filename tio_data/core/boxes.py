@@ -82,8 +82,34 @@ class TokenParseError(ValueError):
 # --------------------------------------------------------------------------- conversions
 
 
+# The fast path of _four: exactly these types (a bool, a subclass, NumPy take the checked one).
+_PLAIN_SEQUENCES = (list, tuple)
+_PLAIN_NUMBERS = (float, int)
+
+
 def _four(values: Sequence[float], what: str) -> BoxTuple:
-    """Four real numbers as floats, or ``box_malformed``. Every conversion starts here."""
+    """Four real numbers as floats, or ``box_malformed``. Every conversion starts here.
+
+    A list or tuple of four plain floats or ints (what JSON and pickles give) takes a fast
+    path without the ABC checks (a box conversion runs several times per sample); anything
+    else, and an int too large for a float, takes the checked path below, so the verdicts
+    are the same."""
+    if type(values) in _PLAIN_SEQUENCES and len(values) == 4:
+        a, b, c, d = values
+        if (
+            type(a) in _PLAIN_NUMBERS
+            and type(b) in _PLAIN_NUMBERS
+            and type(c) in _PLAIN_NUMBERS
+            and type(d) in _PLAIN_NUMBERS
+        ):
+            try:
+                return float(a), float(b), float(c), float(d)
+            except OverflowError:
+                pass  # the checked path names the coordinate
+    return _four_checked(values, what)
+
+
+def _four_checked(values: Sequence[float], what: str) -> BoxTuple:
     if isinstance(values, str | bytes | bytearray | Mapping) or not hasattr(values, "__len__"):
         raise BoxError(
             "box_malformed", f"{what} must be a list of 4 numbers, got {type(values).__name__}"
