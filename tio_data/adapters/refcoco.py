@@ -60,6 +60,7 @@ import copyreg
 import io
 import itertools
 import json
+import os
 import pickle
 import re
 import struct
@@ -316,12 +317,20 @@ def load_refs(path: Path) -> list[Any]:
     UTF-8, undecodable bytes kept as lone surrogates, so that only the ref carrying them is
     rejected (``text_invalid``). Raises :class:`RefsUnreadableError`.
     """
+    with _open_refs(path) as fh:
+        return _load_open_refs(fh)
+
+
+def _open_refs(path: Path) -> BinaryIO:
     try:
-        fh = open_regular(path, max_bytes=MAX_REFS_BYTES)
+        return open_regular(path, max_bytes=MAX_REFS_BYTES)
     except OSError as exc:
         raise RefsUnreadableError(f"the refs file cannot be opened: {exc.strerror}") from None
-    with fh:  # its size is checked before reading (open_regular): then read at once,
-        data = fh.read(MAX_REFS_BYTES + 1)  # the unpickler's one-byte reads are fastest
+
+
+def _load_open_refs(fh: BinaryIO) -> list[Any]:
+    # its size is checked before reading (open_regular): then read at once,
+    data = fh.read(MAX_REFS_BYTES + 1)  # the unpickler's one-byte reads are fastest
     if len(data) > MAX_REFS_BYTES:  # it grew after the check
         raise RefsUnreadableError(f"the refs file is larger than the limit {MAX_REFS_BYTES}")
     stream = io.BytesIO(data)
@@ -332,6 +341,39 @@ def load_refs(path: Path) -> list[Any]:
     if not isinstance(refs, list):
         raise RefsUnreadableError(f"the refs pickle holds a {type(refs).__name__}, not a list")
     return refs
+
+
+RefsKey = tuple[str, int, int, int, int]  # path, device, inode, size, mtime_ns
+
+
+class RefsCache:
+    """The last refs file a process loaded, by path and the open file's identity (device,
+    inode, size, mtime_ns): each of a refs file's split tasks needs its refs, and loading
+    one with the bounded pure-Python unpickler is seconds at RefCOCO's size, so a process
+    loads each file once instead of once per split. One entry (a loaded file is ~100 MB
+    of objects at RefCOCO's size), dropped by the file's last split task (:meth:`drop`);
+    a file changed on disk has another key and is loaded again. The list is shared: its
+    readers do not change it."""
+
+    def __init__(self) -> None:
+        self._entry: tuple[RefsKey, list[Any]] | None = None
+
+    def load(self, path: Path) -> list[Any]:
+        with _open_refs(path) as fh:
+            st = os.fstat(fh.fileno())
+            key = (os.fspath(path), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+            if self._entry is not None and self._entry[0] == key:
+                return self._entry[1]
+            self._entry = None  # the old file's refs are freed before the next is loaded
+            refs = _load_open_refs(fh)
+        self._entry = (key, refs)
+        return refs
+
+    def drop(self) -> None:
+        self._entry = None
+
+
+REFS_CACHE = RefsCache()  # per process: the scan tasks a worker runs share it
 
 
 def _unpickle(fh: BinaryIO) -> Any:
@@ -593,7 +635,7 @@ class RefCocoAdapter(Adapter):
         # A refs file that cannot be loaded holds refs of every split, evaluation ones
         # included: its reject's split is unknown (the leakage gate's unknown images).
         try:
-            refs = load_refs(f.path)
+            refs = REFS_CACHE.load(f.path)
         except RefsUnreadableError as exc:
             yield self.reject(f, "file_unreadable", str(exc), row=0, split_known=False)
             return
@@ -604,6 +646,8 @@ class RefCocoAdapter(Adapter):
         plan = RefSplitTasks.of(refs)
         mine = [(i, ref) for i, ref in enumerate(refs) if plan.task_of(ref) == f.split]
         del refs  # only this task's refs are kept
+        if f.split == plan.splits[-1]:  # the file's last task (the tasks run in split order)
+            REFS_CACHE.drop()
         coco = read_coco_tables(
             self.root / INSTANCES,
             ann_ids=_ids_of(mine, "ann_id"),
