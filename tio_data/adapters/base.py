@@ -337,7 +337,14 @@ class Adapter(ABC):
         """A record's image path, resolved under ``under`` (default: the image folder) and
         confined to :attr:`roots`; :class:`UnsafePathError` if it leads elsewhere."""
         base = self.image_root if under is None else under
-        return confine(base, relative, self._real_roots, roots_resolved=True)
+        return confine(
+            base, relative, self._real_roots, roots_resolved=True, real_dirs=self._real_dirs
+        )
+
+    @cached_property
+    def _real_dirs(self) -> dict[tuple[str, str], str]:
+        """The resolved image folders this adapter (one scan task) has seen (:func:`confine`)."""
+        return {}
 
     def _require_root(self) -> None:
         if not self.root.is_dir():

@@ -69,7 +69,12 @@ file_kind = _kind  # what a non-regular file is, for messages ("a FIFO", "a dire
 
 
 def confine(
-    base: Path, relative: str, roots: Sequence[Path], *, roots_resolved: bool = False
+    base: Path,
+    relative: str,
+    roots: Sequence[Path],
+    *,
+    roots_resolved: bool = False,
+    real_dirs: dict[tuple[str, str], str] | None = None,
 ) -> Path:
     """``base / relative``, resolved, if it lies under one of ``roots`` (resolved too,
     unless ``roots_resolved`` says the caller already did: an adapter resolves its roots
@@ -78,6 +83,11 @@ def confine(
     ``relative`` comes from a record. It must be a relative path; the resolved result
     (symlinks followed) must be inside a root. Raises :class:`UnsafePathError` otherwise.
     The file need not exist: a missing file is the caller's ``image_missing``.
+
+    ``real_dirs``, a cache the caller keeps for one scan task, holds the resolved folders
+    already seen: thousands of records name files of one folder, and resolving its path
+    again is an ``lstat`` per component; the file's own name is still checked each time
+    (a symlink is resolved whole).
     """
     if not isinstance(relative, str):
         raise UnsafePathError(f"a path must be a string, got {type(relative).__name__}")
@@ -85,11 +95,33 @@ def confine(
         raise UnsafePathError("the path contains a NUL character")
     if relative.startswith(("/", "\\")) or Path(relative).is_absolute():
         raise UnsafePathError(f"absolute path {relative!r} in a record")
-    resolved = Path(os.path.realpath(base / relative))
+    if real_dirs is None:
+        resolved = Path(os.path.realpath(base / relative))
+    else:
+        resolved = Path(_resolved(os.fspath(base), relative, real_dirs))
     for root in roots:
         if resolved.is_relative_to(root if roots_resolved else Path(os.path.realpath(root))):
             return resolved
     raise UnsafePathError(f"{relative!r} resolves outside the sources root")
+
+
+def _resolved(base: str, relative: str, real_dirs: dict[tuple[str, str], str]) -> str:
+    """``os.path.realpath(base/relative)``, the folder's part from ``real_dirs``: the same
+    path when the last component is a plain name that is not a symlink (realpath resolves
+    a folder, then appends a name that is not a link, or that does not exist, as it is)."""
+    head, _, name = relative.rpartition("/")
+    if name in ("", ".", ".."):
+        return os.path.realpath(os.path.join(base, relative))
+    folder = real_dirs.get((base, head))
+    if folder is None:
+        folder = os.path.realpath(os.path.join(base, head) if head else base)
+        real_dirs[(base, head)] = folder
+    candidate = os.path.join(folder, name)
+    try:
+        is_link = stat.S_ISLNK(os.lstat(candidate).st_mode)
+    except OSError:  # missing (or unreadable): realpath keeps the name as it is
+        is_link = False
+    return os.path.realpath(candidate) if is_link else candidate
 
 
 def open_regular(path: Path, *, max_bytes: int | None = None) -> BinaryIO:
