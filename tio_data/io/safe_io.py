@@ -109,9 +109,10 @@ def _resolved(base: str, relative: str, real_dirs: dict[tuple[str, str], str]) -
     """``os.path.realpath(base/relative)``, the folder's part from ``real_dirs``: the same
     path when the last component is a plain name that is not a symlink (realpath resolves
     a folder, then appends a name that is not a link, or that does not exist, as it is)."""
+    parts = relative.split("/")
+    if "" in parts or "." in parts or parts[-1] == "..":  # what pathlib would normalize first
+        return os.path.realpath(Path(base) / relative)
     head, _, name = relative.rpartition("/")
-    if name in ("", ".", ".."):
-        return os.path.realpath(os.path.join(base, relative))
     folder = real_dirs.get((base, head))
     if folder is None:
         folder = os.path.realpath(os.path.join(base, head) if head else base)
