@@ -14,6 +14,7 @@ import pickle
 import socket
 import struct
 import threading
+import time
 import warnings
 import zlib
 from collections.abc import Iterable
@@ -838,3 +839,48 @@ def test_float_pixels_are_unsupported() -> None:
     with pytest.raises(ImageError) as err:
         images._check_header(Image.new("F", (2, 2)), "PNG", MAX_PIXELS)
     assert err.value.code == "image_format_unsupported"
+
+
+def _aged(path: Path, data: bytes, age_s: float = 60.0) -> Path:
+    """``data`` written to ``path`` with an mtime in the past (not "racy": cacheable)."""
+    path.write_bytes(data)
+    past = time.time_ns() - int(age_s * 1e9)
+    os.utime(path, ns=(past, past))
+    return path
+
+
+def test_a_process_probes_each_file_once_across_probers(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Scan tasks (one prober each) of one process share the probes of a file, results and
+    errors, by its identity: a file changed on disk (content and mtime, or replaced) is
+    probed again; a missing file and a file just written are never cached."""
+    monkeypatch.setattr(images, "_PROBED_FILES", ErrorCachingLRU(16))
+    calls = counting_reads(monkeypatch)
+    good = _aged(tmp_path / "good.jpg", SMALL_JPEG)
+    bad = _aged(tmp_path / "bad.jpg", SMALL_JPEG[:100])
+    for _ in range(3):
+        prober = ImageProber(max_bytes=MAX_BYTES, max_pixels=MAX_PIXELS, decode=False)
+        assert prober(good).width == 16
+        assert code_of(prober, bad) == "image_corrupt"
+        assert code_of(prober, tmp_path / "missing.jpg") == "image_missing"
+    assert calls.count(good) == 1 and calls.count(bad) == 1
+    assert calls.count(tmp_path / "missing.jpg") == 3
+    # other limits: another probe
+    assert code_of(ImageProber(max_bytes=100, max_pixels=MAX_PIXELS), good) == "image_too_large"
+    # the bad file repaired in place (an older mtime than now, but another one): probed again
+    _aged(bad, SMALL_JPEG, age_s=30.0)
+    assert ImageProber(max_bytes=MAX_BYTES, max_pixels=MAX_PIXELS, decode=False)(bad).width == 16
+    # replaced by another file with the same size and mtime: another inode
+    other = _aged(tmp_path / "other.jpg", SMALL_JPEG[:100])
+    st = good.stat()
+    os.utime(other, ns=(st.st_atime_ns, st.st_mtime_ns))
+    os.replace(other, good)
+    replaced = ImageProber(max_bytes=MAX_BYTES, max_pixels=MAX_PIXELS, decode=False)
+    assert code_of(replaced, good) == "image_corrupt"
+    # just written: read each time
+    fresh = tmp_path / "fresh.jpg"
+    fresh.write_bytes(SMALL_JPEG)
+    for _ in range(2):
+        ImageProber(max_bytes=MAX_BYTES, max_pixels=MAX_PIXELS, decode=False)(fresh)
+    assert calls.count(fresh) == 2

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import pickle
+import time
 from pathlib import Path
 
 import pytest
@@ -15,8 +16,12 @@ from tio_data.adapters import refcoco
 from tio_data.adapters.refcoco import RefsCache, RefsUnreadableError
 
 
-def _write(path: Path, refs: list[dict[str, object]]) -> None:
+def _write(path: Path, refs: list[dict[str, object]], age_s: float = 60.0) -> None:
+    """Write ``refs`` with an mtime ``age_s`` in the past (a file just written is "racy":
+    not cached, see test_a_file_just_written_is_not_cached)."""
     path.write_bytes(pickle.dumps(refs, protocol=2))
+    past = time.time_ns() - int(age_s * 1e9)
+    os.utime(path, ns=(past, past))
 
 
 @pytest.fixture
@@ -52,9 +57,8 @@ def test_a_changed_file_is_loaded_again(tmp_path: Path, loads: list[int]) -> Non
     cache = RefsCache()
     assert cache.load(path) == [{"ref_id": 1, "split": "train"}]
     st = path.stat()
-    _write(path, [{"ref_id": 2, "split": "train"}])  # same size, new content
+    _write(path, [{"ref_id": 2, "split": "train"}], age_s=59.0)  # same size, new content
     assert path.stat().st_size == st.st_size
-    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns + 1))
     assert cache.load(path) == [{"ref_id": 2, "split": "train"}]
     # replaced by another file of the same size and mtime: another inode
     other = tmp_path / "other.p"
@@ -88,3 +92,13 @@ def test_an_unreadable_file_is_not_cached(tmp_path: Path) -> None:
     assert cache.load(path) == [{"ref_id": 1}]
     with pytest.raises(RefsUnreadableError, match="cannot be opened"):
         cache.load(tmp_path / "missing.p")
+
+
+def test_a_file_just_written_is_not_cached(tmp_path: Path, loads: list[int]) -> None:
+    """Its mtime may not move at a second write within the clock's granularity."""
+    path = tmp_path / "refs(unc).p"
+    path.write_bytes(pickle.dumps([{"ref_id": 1}], protocol=2))
+    cache = RefsCache()
+    cache.load(path)
+    cache.load(path)
+    assert len(loads) == 2

@@ -99,7 +99,7 @@ from tio_data.core.text import clean_text
 from tio_data.errors import TioDataError
 from tio_data.io.json_documents import BadJsonItem, iter_json_items
 from tio_data.io.readers import BadItem
-from tio_data.io.safe_io import open_regular
+from tio_data.io.safe_io import open_regular, racy
 
 REFER = "refer"
 HUB = "hub"
@@ -366,7 +366,8 @@ class RefsCache:
                 return self._entry[1]
             self._entry = None  # the old file's refs are freed before the next is loaded
             refs = _load_open_refs(fh)
-        self._entry = (key, refs)
+        if not racy(st):  # a file just written may change again unseen: not kept
+            self._entry = (key, refs)
         return refs
 
     def drop(self) -> None:

@@ -43,12 +43,13 @@ import hashlib
 import io
 import os
 import re
+import stat
 import struct
 import threading
 import warnings
 import zlib
 from collections import Counter, OrderedDict
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Hashable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -60,7 +61,7 @@ from PIL import Image, UnidentifiedImageError
 from tio_data.core.boxes import orient_box, oriented_size
 from tio_data.io import jpeg_codec
 from tio_data.io.files import tmp_path
-from tio_data.io.safe_io import FileTooLargeError, NotRegularFileError, read_regular
+from tio_data.io.safe_io import FileTooLargeError, NotRegularFileError, racy, read_regular
 
 T = TypeVar("T")
 
@@ -560,10 +561,10 @@ class ErrorCachingLRU(Generic[T]):
     not grow with the input."""
 
     def __init__(self, max_entries: int) -> None:
-        self._cache: OrderedDict[str, T | ImageError] = OrderedDict()
+        self._cache: OrderedDict[Hashable, T | ImageError] = OrderedDict()
         self._max = max_entries
 
-    def get(self, key: str, compute: Callable[[], T]) -> T:
+    def get(self, key: Hashable, compute: Callable[[], T]) -> T:
         hit = self._cache.get(key)
         if hit is None:
             try:
@@ -578,6 +579,15 @@ class ErrorCachingLRU(Generic[T]):
         if isinstance(hit, ImageError):
             raise hit
         return hit
+
+
+# The scan's probes of one process across its tasks, by the file's identity (path, device,
+# inode, size, mtime, ctime) and the probe's limits: the sources share images (a COCO
+# photo is shown by GuessWhat?!, the three RefCOCOs, VisDial and LLaVA), and a scan task's
+# own LRU forgets them between tasks. A file changed on disk has another key. ~0.5 KB an
+# entry: 128K entries (TiO's 135K images, about) stay under 70 MB.
+PROBED_FILES_MAX = 1 << 17
+_PROBED_FILES: ErrorCachingLRU[ImageInfo] = ErrorCachingLRU(PROBED_FILES_MAX)
 
 
 class ImageProber:
@@ -596,7 +606,19 @@ class ImageProber:
         self._lru: ErrorCachingLRU[ImageInfo] = ErrorCachingLRU(max_entries)
 
     def __call__(self, path: Path) -> ImageInfo:
-        return self._lru.get(os.fspath(path), lambda: self._verify(path))
+        return self._lru.get(os.fspath(path), lambda: self._probe_file(path))
+
+    def _probe_file(self, path: Path) -> ImageInfo:
+        """The process's result for this very file (:data:`_PROBED_FILES`), or a new one."""
+        try:
+            st = os.stat(path)
+        except OSError:
+            return self._verify(path)  # missing, or a parent not a folder: read_image says so
+        if not stat.S_ISREG(st.st_mode) or racy(st):
+            return self._verify(path)
+        key = (os.fspath(path), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
+        key += (self.max_bytes, self.max_pixels, self.decode)
+        return _PROBED_FILES.get(key, lambda: self._verify(path))
 
     def _verify(self, path: Path) -> ImageInfo:
         data = read_image(path, max_bytes=self.max_bytes)

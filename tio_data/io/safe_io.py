@@ -21,6 +21,7 @@ from __future__ import annotations
 import errno
 import os
 import stat
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import BinaryIO
@@ -49,6 +50,17 @@ class FileTooLargeError(OSError):
         )
         self.size = size
         self.limit = limit
+
+
+# A file written this recently may be written again within the clock's granularity (a
+# few ms) without its size or mtime moving: a cache by file identity does not keep it
+# (git's "racily clean" rule).
+RACY_SECONDS = 2.0
+
+
+def racy(st: os.stat_result) -> bool:
+    """True when a file's identity cannot yet vouch for its content (see RACY_SECONDS)."""
+    return st.st_mtime_ns > time.time_ns() - int(RACY_SECONDS * 1e9)
 
 
 def _kind(mode: int) -> str:
