@@ -580,14 +580,23 @@ class ErrorCachingLRU(Generic[T]):
             raise hit
         return hit
 
+    def clear(self) -> None:
+        self._cache.clear()
 
-# The scan's probes of one process across its tasks, by the file's identity (path, device,
-# inode, size, mtime, ctime) and the probe's limits: the sources share images (a COCO
-# photo is shown by GuessWhat?!, the three RefCOCOs, VisDial and LLaVA), and a scan task's
-# own LRU forgets them between tasks. A file changed on disk has another key. ~0.5 KB an
-# entry: 128K entries (TiO's 135K images, about) stay under 70 MB.
-PROBED_FILES_MAX = 1 << 17
+
+# The scan's probes of one process across its tasks, by the file's identity (device,
+# inode, size, mtime, ctime: a hard link is the same file) and the probe's limits: the
+# sources share images (a COCO photo is shown by GuessWhat?!, the three RefCOCOs, VisDial
+# and LLaVA), and a scan task's own LRU forgets them between tasks. A file changed on disk
+# has another key. ~600 bytes an entry: 64K entries are ~40 MB; the driver empties it
+# between stages (forget_probed_files, from release_memory).
+PROBED_FILES_MAX = 1 << 16
 _PROBED_FILES: ErrorCachingLRU[ImageInfo] = ErrorCachingLRU(PROBED_FILES_MAX)
+
+
+def forget_probed_files() -> None:
+    """Empty this process's probes (:data:`_PROBED_FILES`): the scan is over."""
+    _PROBED_FILES.clear()
 
 
 class ImageProber:
@@ -616,7 +625,7 @@ class ImageProber:
             return self._verify(path)  # missing, or a parent not a folder: read_image says so
         if not stat.S_ISREG(st.st_mode) or racy(st):
             return self._verify(path)
-        key = (os.fspath(path), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
+        key = (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
         key += (self.max_bytes, self.max_pixels, self.decode)
         return _PROBED_FILES.get(key, lambda: self._verify(path))
 

@@ -18,6 +18,7 @@ from typing import Any
 
 import pyarrow as pa
 
+from tio_data.core.images import forget_probed_files
 from tio_data.pipeline.executors.spec import Advance, ExecutorSpec, TaskFn
 
 _session_pools: dict[ExecutorSpec, ProcessPoolExecutor] = {}  # of the open local sessions
@@ -42,6 +43,7 @@ def release_memory() -> None:
     """Give the memory a finished stage freed back to the system, so that the driver's
     peak is the largest stage's, not the sum of their leftovers: Python's garbage, Arrow's
     pool (jemalloc keeps freed pages) and glibc's heap (``malloc_trim``)."""
+    forget_probed_files()  # the scan's image probes (the driver runs scan tasks at 1 worker)
     gc.collect()
     pa.default_memory_pool().release_unused()
     if _LIBC is not None:
