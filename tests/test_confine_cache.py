@@ -13,7 +13,8 @@ from hypothesis import strategies as st
 
 from tio_data.io.safe_io import UnsafePathError, confine
 
-_PARTS = ["a", "b", "link_a", "link_file", "outside", "missing", "..", ".", "", "f.jpg", "loop"]
+_PARTS = ["a", "b", "link_a", "link_file", "outside", "sibling", "missing", "..", ".", "", "f.jpg"]
+_PARTS += ["loop", "images_2"]
 
 
 def _tree(root: Path) -> Path:
@@ -29,12 +30,18 @@ def _tree(root: Path) -> Path:
     os.symlink("b/f.jpg", images / "a" / "link_file")
     os.symlink(root / "elsewhere", images / "outside")
     os.symlink("loop", images / "a" / "loop")
+    (root / "images_2").mkdir()  # shares the root's name as a prefix: not under it
+    (root / "images_2" / "f.jpg").write_bytes(b"w")
+    os.symlink(root / "images_2", images / "sibling")
     return images
 
 
 def _verdict(images: Path, relative: str, real_dirs: dict[tuple[str, str], str] | None) -> str:
+    """confine's answer; without a cache, the roots resolved by confine itself."""
     try:
-        return os.fspath(confine(images, relative, [images], real_dirs=real_dirs))
+        return os.fspath(
+            confine(images, relative, [images], real_dirs=real_dirs, roots_resolved=bool(real_dirs))
+        )
     except UnsafePathError as err:
         return f"unsafe: {err}"
 
@@ -49,6 +56,16 @@ def test_cached_folders_resolve_as_realpath(  # type: ignore[no-untyped-def]
     for parts in paths:  # one cache over several records, as in a scan task
         relative = "/".join(parts)
         assert _verdict(images, relative, cache) == _verdict(images, relative, None), relative
+        if not relative.startswith("/"):  # (an absolute path is refused before resolving)
+            assert _verdict(images, relative, None) == _pathlib_verdict(images, relative)
+
+
+def _pathlib_verdict(images: Path, relative: str) -> str:
+    """What confine answered before it compared strings: ``Path.is_relative_to``."""
+    resolved = Path(os.path.realpath(images / relative))
+    if resolved.is_relative_to(Path(os.path.realpath(images))):
+        return os.fspath(resolved)
+    return f"unsafe: {relative!r} resolves outside the sources root"
 
 
 def test_a_link_to_outside_is_refused_with_the_cache(tmp_path: Path) -> None:
@@ -56,7 +73,13 @@ def test_a_link_to_outside_is_refused_with_the_cache(tmp_path: Path) -> None:
     cache: dict[tuple[str, str], str] = {}
     assert confine(images, "a/f.jpg", [images], real_dirs=cache) == images / "a" / "f.jpg"
     assert confine(images, "a/link_file", [images], real_dirs=cache) == images / "a/b/f.jpg"
-    for relative in ("outside/f.jpg", "a/../../elsewhere/f.jpg", "link_a/../outside/f.jpg"):
+    for relative in (
+        "outside/f.jpg",
+        "a/../../elsewhere/f.jpg",
+        "link_a/../outside/f.jpg",
+        "sibling/f.jpg",
+        "../images_2/f.jpg",
+    ):
         with pytest.raises(UnsafePathError):
             confine(images, relative, [images], real_dirs=cache)
     os.symlink(tmp_path / "elsewhere" / "f.jpg", images / "a" / "escape.jpg")

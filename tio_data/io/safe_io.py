@@ -108,13 +108,19 @@ def confine(
     if relative.startswith(("/", "\\")) or Path(relative).is_absolute():
         raise UnsafePathError(f"absolute path {relative!r} in a record")
     if real_dirs is None:
-        resolved = Path(os.path.realpath(base / relative))
+        resolved = os.path.realpath(base / relative)
     else:
-        resolved = Path(_resolved(os.fspath(base), relative, real_dirs))
+        resolved = _resolved(os.fspath(base), relative, real_dirs)
     for root in roots:
-        if resolved.is_relative_to(root if roots_resolved else Path(os.path.realpath(root))):
-            return resolved
+        if _is_under(resolved, os.fspath(root) if roots_resolved else os.path.realpath(root)):
+            return Path(resolved)
     raise UnsafePathError(f"{relative!r} resolves outside the sources root")
+
+
+def _is_under(path: str, root: str) -> bool:
+    """``Path(path).is_relative_to(root)`` for the normalized absolute paths realpath gives
+    (no ``.``, ``..``, doubled or trailing slash), without building ``Path`` objects."""
+    return path == root or path.startswith(root if root.endswith("/") else root + "/")
 
 
 def _resolved(base: str, relative: str, real_dirs: dict[tuple[str, str], str]) -> str:
