@@ -361,7 +361,14 @@ class Adapter(ABC):
         first = relative.split("/", 1)[0]
         if first in self.archive_names:
             base = self.folder_base(first, base)
-        return confine(base, relative, self._real_roots, roots_resolved=True)
+        return confine(
+            base, relative, self._real_roots, roots_resolved=True, real_dirs=self._real_dirs
+        )
+
+    @cached_property
+    def _real_dirs(self) -> dict[tuple[str, str], str]:
+        """The resolved image folders this adapter (one scan task) has seen (:func:`confine`)."""
+        return {}
 
     def folder_base(self, name: str, documented: Path) -> Path:
         """Where the archive folder ``name`` is: under ``documented`` (the README's place),
