@@ -68,7 +68,8 @@ tree written without ``bad_records``.
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Collection
+import time
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -83,9 +84,10 @@ from tio_data.demo.invig import INVIG_HUB3_SCHEMA as INVIG_HUB3_SCHEMA
 from tio_data.demo.invig import INVIG_RECORDS
 from tio_data.demo.llava import write_llava
 from tio_data.demo.openimages import write_openimages
-from tio_data.demo.photos import SYNTHETIC, DemoImages, PhotoRenderer
+from tio_data.demo.photos import PHOTO, SYNTHETIC, DemoImages, PhotoRenderer
 from tio_data.demo.refcoco import write_refcoco
 from tio_data.demo.scene import CATEGORIES, Category, category_colour
+from tio_data.demo.sharing import SharedImages
 from tio_data.demo.tree import (
     MARKER,
     REJECTS_FILE,
@@ -129,6 +131,7 @@ class DemoSummary:
     images: int
     records: dict[str, int]
     planted_rejects: int
+    photos: int = 0  # photo-like images of real size among ``images``
 
 
 SOURCES: tuple[str, ...] = (
@@ -164,6 +167,12 @@ def write_demo_sources(
     images: DemoImages = SYNTHETIC,
     sources: Collection[str] | None = None,
     workers: int | None = None,
+    counts: Mapping[str, int] | None = None,
+    share: Mapping[str, float] | None = None,
+    photo_every: int = 0,
+    photo_limit: int = 0,
+    progress: Callable[[str, dict[str, int], int, float], None] | None = None,
+    note: str = "",
 ) -> DemoSummary:
     """Write a demo source tree under ``out_dir``; the same arguments give the same bytes.
 
@@ -174,6 +183,13 @@ def write_demo_sources(
     :data:`SOURCES`) writes only some sources; each source draws from its own seeded stream,
     so their files are the same as in the full tree. ``workers`` is the number of processes
     that render photo images (None: one per core, 0: this process); it never changes a byte.
+
+    A profile (:func:`tio_data.demo.profile.write_profile_sources`) also passes ``counts``
+    (records per ``"{source}/{split}"``, replacing the defaults times ``scale``), ``share``
+    (per consumer source, the share of its new images taken from earlier sources, see
+    :mod:`tio_data.demo.sharing`), ``photo_every``/``photo_limit`` (every k-th image, at most
+    that many, a photo-like JPEG of real size), ``progress`` (called after each source with
+    its name, records, images and seconds) and ``note`` (appended to ``DEMO.md``).
     """
     if scale < 1:
         raise ValueError(f"scale must be >= 1, got {scale}")
@@ -184,15 +200,34 @@ def write_demo_sources(
         raise ValueError(f"sources must be some of {', '.join(SOURCES)}; got {got}")
     root = Path(out_dir)
     _prepare_dir(root)
-    renderer = PhotoRenderer(seed, images, workers) if images.photo else None
-    run = _Run(root=root, seed=seed, style=images, renderer=renderer)
+    photo_subset = photo_every > 0 and photo_limit > 0
+    renderer = (
+        PhotoRenderer(seed, PHOTO if photo_subset else images, workers)
+        if images.photo or photo_subset
+        else None
+    )
+    run = _Run(
+        root=root,
+        seed=seed,
+        style=images,
+        renderer=renderer,
+        counts=dict(counts or {}),
+        shared=SharedImages(dict(share)) if share else None,
+        photo_every=photo_every if photo_subset else 0,
+        photo_limit=photo_limit,
+    )
     text = _demo_md(scale, seed, bad_records, images, None if sources is None else chosen)
-    run.path(MARKER).write_text(text, encoding="utf-8")
+    run.path(MARKER).write_text(text + (f"\n{note}\n" if note else ""), encoding="utf-8")
     rejects: list[dict[str, Any]] = []
     records: dict[str, int] = {}
     try:
         for name in chosen:
-            records |= _WRITERS[name](run, scale, bad_records, rejects)
+            start, images_before = time.perf_counter(), run.images
+            written = _WRITERS[name](run, scale, bad_records, rejects)
+            records |= written
+            if progress is not None:
+                elapsed = time.perf_counter() - start
+                progress(name, written, run.images - images_before, elapsed)
     except BaseException:
         if renderer is not None:
             renderer.close(cancel=True)
@@ -208,4 +243,5 @@ def write_demo_sources(
         images=run.images,
         records=records,
         planted_rejects=len(rejects),
+        photos=run.photos,
     )

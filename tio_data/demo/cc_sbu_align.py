@@ -75,7 +75,8 @@ def write_cc_sbu_align(
     """``filter_cap.json`` and its images; returns good records per ``source/split``."""
     rng = random.Random(f"{run.seed}:cc_sbu_align")
     ids = _Ids(rng, rng.randint(1, 20), 6)
-    images = [_new_image(run, rng, ids) for _ in range(CC_SBU_IMAGES * scale)]
+    n_records = run.n(f"{SOURCE}/train", (CC_SBU_IMAGES + 1) * scale)
+    images = [_new_image(run, rng, ids) for _ in range(n_records - scale)]
     entries = [{"image_id": im.key, "caption": _caption(rng, im)} for im in images]
     for k in range(scale):  # a second caption of an image already captioned
         image = images[(3 + k * CC_SBU_IMAGES) % len(images)]

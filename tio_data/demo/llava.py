@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from tio_data.demo.scene import _Ids, _ImageSpec, _Obj, _random_objects, _side
+from tio_data.demo.sharing import Taker, coco_2014
 from tio_data.demo.writers import _Run
 
 LLAVA_RECORDS: dict[str, int] = {
@@ -170,7 +171,12 @@ def _detail(rng: random.Random, image: _ImageSpec) -> list[dict[str, str]]:
     return _turns([(request, answer)], before=False)
 
 
-def _new_image(run: _Run, rng: random.Random, ids: _Ids, made: int) -> _ImageSpec:
+def _new_image(run: _Run, rng: random.Random, ids: _Ids, made: int, shared: Taker) -> _ImageSpec:
+    """A new COCO 2017 image, or (with a profile's sharing) an earlier source's COCO 2014
+    photo, which the adapter finds under its 2014 name."""
+    reused = shared.take()
+    if reused is not None:
+        return reused
     image_id = ids.next()
     width, height = run.image_size(rng, "coco")
     if made % _FALLBACK_EVERY == _FALLBACK_EVERY - 1:
@@ -227,21 +233,24 @@ def write_llava(run: _Run, scale: int, bad_records: bool, rejects: list[dict]) -
     the recipe's source names being the task names (``llava_conversation_58k``, ...)."""
     rng = random.Random(f"{run.seed}:llava")
     ids = _Ids(rng, _ID_START + rng.randint(0, 1000), 400)
-    n_images = LLAVA_RECORDS["conversation_58k"] * scale
-    images = [_new_image(run, rng, ids, made) for made in range(n_images)]
+    n = {stem: run.n(f"{_source_name(stem)}/train", k * scale) for stem, k in LLAVA_RECORDS.items()}
+    shared = run.taker(rng, "llava", coco_2014)
+    images = [_new_image(run, rng, ids, made, shared) for made in range(max(n.values()))]
     files: dict[str, list[dict[str, Any]]] = {
-        "conversation_58k": [_item(im, _conversation(rng, im, i)) for i, im in enumerate(images)],
+        "conversation_58k": [
+            _item(im, _conversation(rng, im, i))
+            for i, im in enumerate(images[: n["conversation_58k"]])
+        ],
         "complex_reasoning_77k": [
             _item(im, _complex_reasoning(rng, im, i))
-            for i, im in enumerate(images[: LLAVA_RECORDS["complex_reasoning_77k"] * scale])
+            for i, im in enumerate(images[: n["complex_reasoning_77k"]])
         ],
-        "detail_23k": [
-            _item(im, _detail(rng, im)) for im in images[: LLAVA_RECORDS["detail_23k"] * scale]
-        ],
+        "detail_23k": [_item(im, _detail(rng, im)) for im in images[: n["detail_23k"]]],
     }
     merged = [item for items in files.values() for item in items]
     rng.shuffle(merged)
-    files["llava_instruct_150k"] = merged
+    # the real merged file is not the whole of the three (150K of their 158K items)
+    files["llava_instruct_150k"] = merged[: run.n("llava_instruct_150k/train", len(merged))]
     counts: dict[str, int] = {}
     for stem in ("llava_instruct_150k", "conversation_58k", "complex_reasoning_77k", "detail_23k"):
         rel = f"{LLAVA_DIR}/{stem}.json"

@@ -44,6 +44,7 @@ from typing import Any
 
 from tio_data.demo.bad_records import _reject
 from tio_data.demo.scene import CATEGORIES, _Box, _ImageSpec, _Obj, _random_box
+from tio_data.demo.sharing import openimages_split
 from tio_data.demo.writers import _Run
 
 SOURCE = "openimages"
@@ -161,6 +162,8 @@ class _Images:
     def __init__(self, run: _Run, rng: random.Random) -> None:
         self.run, self.rng = run, rng
         self.used: set[str] = set()
+        # InViG's images of each split, reused with a profile's sharing
+        self.shared = {s: run.taker(rng, SOURCE, openimages_split(s)) for s in SPLITS}
 
     def new_key(self) -> str:
         while True:
@@ -174,6 +177,9 @@ class _Images:
 
     def new_image(self, split: str, objects: tuple[_Obj, ...] | None = None) -> _ImageSpec:
         rng = self.rng
+        reused = self.shared[split].take() if objects is None else None
+        if reused is not None:
+            return reused
         width, height = self.run.image_size(rng, "openimages")
         key = self.new_key()
         if objects is None:
@@ -226,7 +232,8 @@ def write_openimages(
     records: dict[str, int] = {}
     train_specs: list[_ImageSpec] = []
     for split in SPLITS:
-        lines[split], specs = _split_lines(rng, images, split, OPENIMAGES_IMAGES[split] * scale)
+        n = run.n(f"{SOURCE}/{split}", OPENIMAGES_IMAGES[split] * scale)
+        lines[split], specs = _split_lines(rng, images, split, n)
         records[f"{SOURCE}/{split}"] = len(specs)
         if split == "train":
             train_specs = specs

@@ -41,7 +41,7 @@ from typing import Literal
 import numpy as np
 from PIL import Image, ImageDraw
 
-from tio_data.demo.scene import _ImageSpec
+from tio_data.demo.scene import _ImageSpec, _random_size
 
 Family = Literal["coco", "openimages"]
 
@@ -78,15 +78,20 @@ class DemoImages:
     ``openimages_long_side`` (pixels, inclusive: half of them at the minimum, the rest uniform
     in the range), 4:3 or 3:2, a fifth of them portrait. Photo images are all JPEG (the
     synthetic style's PNG-behind-``.jpg`` quirk is for adapter tests, not for timing).
+    ``style="thumbnail"`` is the synthetic images at 64-128 x 48-96 px (JPEGs of 1-3 KB):
+    what a TiO-size tree uses, so that 135K images fit on a disk and render in a minute.
     """
 
-    style: Literal["synthetic", "photo"] = "synthetic"
+    style: Literal["synthetic", "thumbnail", "photo"] = "synthetic"
     coco_size: tuple[int, int] = (640, 480)
     openimages_long_side: tuple[int, int] = (1024, 1600)
 
     def __post_init__(self) -> None:
-        if self.style not in ("synthetic", "photo"):
-            raise ValueError(f"DemoImages.style must be 'synthetic' or 'photo', got {self.style!r}")
+        if self.style not in ("synthetic", "thumbnail", "photo"):
+            raise ValueError(
+                "DemoImages.style must be 'synthetic', 'thumbnail' or 'photo', "
+                f"got {self.style!r}"
+            )
         w, h = self.coco_size
         lo, hi = self.openimages_long_side
         if not (64 <= w <= _MAX_SIDE and 64 <= h <= _MAX_SIDE):
@@ -101,6 +106,12 @@ class DemoImages:
     def photo(self) -> bool:
         """Whether images are photo-like (else the small synthetic ones)."""
         return self.style == "photo"
+
+    def small_size(self, rng: random.Random) -> tuple[int, int]:
+        """(width, height) of a new synthetic image (a thumbnail in the thumbnail style)."""
+        if self.style == "thumbnail":
+            return rng.randint(64, 128), rng.randint(48, 96)
+        return _random_size(rng)
 
     def size(self, rng: random.Random, family: Family) -> tuple[int, int]:
         """(width, height) in pixels of a new photo of ``family``, drawn from ``rng``."""
@@ -126,6 +137,9 @@ class DemoImages:
 
 SYNTHETIC = DemoImages()
 """The default: the small synthetic images of :mod:`tio_data.demo.scene`."""
+
+PHOTO = DemoImages(style="photo")
+"""Photo-like JPEGs of real sizes (a profile tree's ``photos`` subset)."""
 
 
 # ---------------------------------------------------------------------------------------------

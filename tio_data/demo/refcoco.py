@@ -54,6 +54,7 @@ from tio_data.demo.scene import (
     _random_objects,
     _side,
 )
+from tio_data.demo.sharing import NO_SHARING, coco_train2014
 from tio_data.demo.writers import _dumps, _hub_schema, _ParquetRows, _Run
 
 REFCOCO_REFS: dict[str, int] = {"train": 40, "val": 8, "testA": 6, "testB": 6}
@@ -81,6 +82,7 @@ class _RefIds:
     dataset's own ref and sentence ids."""
 
     def __init__(self, rng: random.Random) -> None:
+        self.shared = NO_SHARING  # earlier sources' photos, with a profile's sharing
         self.image = _Ids(rng, 900_000_000 + rng.randint(0, 999), 40)
         self.ann = _Ids(rng, 950_000_000 + rng.randint(0, 999), 30)
         self.images_made = 0
@@ -92,6 +94,9 @@ class _RefIds:
 
 
 def _new_image(run: _Run, rng: random.Random, ids: _RefIds) -> _ImageSpec:
+    reused = ids.shared.take()
+    if reused is not None:
+        return reused
     image_id = ids.image.next()
     width, height = run.image_size(rng, "coco")
     spec = _ImageSpec(
@@ -174,6 +179,7 @@ def _dataset_refs(
     scale: int,
     words: Words,
     most_sentences: int,
+    dataset: str,
 ) -> tuple[list[_Ref], list[_ImageSpec], list[_ImageSpec]]:
     """(refs, images in the order made, training images kept for reuse and planting).
 
@@ -184,7 +190,7 @@ def _dataset_refs(
     images: list[_ImageSpec] = []
     pool: list[_ImageSpec] = []
     for split, n in counts.items():
-        n *= scale
+        n = run.n(f"{dataset}/{_BUILD_SPLIT[split]}", n * scale)
         n_reuse = 0 if split == "train" else max(1, round(n * _REUSE_FRACTION))
         if split != "train":
             rng.shuffle(pool)
@@ -215,6 +221,18 @@ def _plus_refs(rng: random.Random, refcoco: list[_Ref]) -> list[_Ref]:
         )
         for r in refcoco
     ]
+
+
+def _first_per_split(run: _Run, dataset: str, refs: list[_Ref]) -> list[_Ref]:
+    """The first refs of each split, as many as the profile gives ``dataset`` (RefCOCO+ has
+    a few refs fewer than RefCOCO); all of them without a profile count."""
+    left = {s: run.n(f"{dataset}/{_BUILD_SPLIT[s]}", -1) for s in _BUILD_SPLIT}
+    kept = []
+    for r in refs:
+        if left[r.split] != 0:
+            left[r.split] -= 1
+            kept.append(r)
+    return kept
 
 
 # --------------------------------------------------------------------------- file contents
@@ -383,9 +401,15 @@ def write_refcoco(
     ``val`` as ``validation``)."""
     rng = random.Random(f"{run.seed}:refcoco")
     ids = _RefIds(rng)
-    refcoco, images, train_images = _dataset_refs(run, rng, ids, REFCOCO_REFS, scale, _unc_words, 3)
-    plus = _plus_refs(rng, refcoco)
-    refcocog, g_images, _ = _dataset_refs(run, rng, ids, REFCOCOG_REFS, scale, _umd_words, 2)
+    ids.shared = run.taker(rng, "refcoco", coco_train2014)
+    refcoco, images, train_images = _dataset_refs(
+        run, rng, ids, REFCOCO_REFS, scale, _unc_words, 3, "refcoco"
+    )
+    plus = _first_per_split(run, "refcocoplus", _plus_refs(rng, refcoco))
+    ids.shared = run.taker(rng, "refcocog", coco_train2014)
+    refcocog, g_images, _ = _dataset_refs(
+        run, rng, ids, REFCOCOG_REFS, scale, _umd_words, 2, "refcocog"
+    )
 
     unc = [_ref_dict(r) for r in refcoco]
     instances = _instances(images)

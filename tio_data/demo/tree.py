@@ -24,11 +24,13 @@ from tio_data.demo.scene import _ImageSpec
 from tio_data.demo.writers import _Run
 
 MARKER = "DEMO.md"
+PROFILE_MARKER = "PROFILE.json"  # a profile tree, complete (tio_data.demo.profile)
 REJECTS_FILE = "EXPECTED_REJECTS.jsonl"
 # Everything a demo run writes at the top level: only these are removed on overwrite.
 _TOP_LEVEL = (
     MARKER,
     REJECTS_FILE,
+    PROFILE_MARKER,
     "coco",
     "openimages",
     "guesswhat",
@@ -53,7 +55,7 @@ def _write_guesswhat(
     ids = _GuessWhatIds(rng)
     pool: list[_ImageSpec] = []
     with _GuessWhatSplitWriters(run, "train") as train:
-        n = GUESSWHAT_GAMES["train"] * scale
+        n = run.n("guesswhat/train", GUESSWHAT_GAMES["train"] * scale)
         for game in _guesswhat_split(run, rng, ids, "train", n, pool):
             train.write(game)
         records = {"guesswhat/train": train.primary.lines}
@@ -61,7 +63,7 @@ def _write_guesswhat(
         templates = pool[:4]  # kept for planting: valid/test pop from the pool
         for split in ("valid", "test"):
             with _GuessWhatSplitWriters(run, split) as w:
-                n = GUESSWHAT_GAMES[split] * scale
+                n = run.n(f"guesswhat/{split}", GUESSWHAT_GAMES[split] * scale)
                 for game in _guesswhat_split(run, rng, ids, split, n, pool):
                     w.write(game)
                 records[f"guesswhat/{split}"] = w.primary.lines
@@ -84,7 +86,7 @@ def _write_invig(
     state = _InvigState(run, rng)
     pool: list[_ImageSpec] = []
     with _InvigSplitWriters(run, "train") as train:
-        n = INVIG_RECORDS["train"] * scale
+        n = run.n("invig/train", INVIG_RECORDS["train"] * scale)
         for image, refs in _invig_split(state, "train", n, pool):
             train.write(image, refs)
         train.drain()
@@ -93,7 +95,7 @@ def _write_invig(
         template = pool[0]
         for split in ("validation", "test"):
             with _InvigSplitWriters(run, split) as w:
-                n = INVIG_RECORDS[split] * scale
+                n = run.n(f"invig/{split}", INVIG_RECORDS[split] * scale)
                 for image, refs in _invig_split(state, split, n, pool):
                     w.write(image, refs)
                 w.drain()

@@ -47,6 +47,7 @@ from typing import Any
 
 from tio_data.demo.bad_records import _reject
 from tio_data.demo.scene import CATEGORIES, _Ids, _ImageSpec, _random_objects
+from tio_data.demo.sharing import NO_SHARING, Taker, coco_2014
 from tio_data.demo.writers import _Run
 
 VISDIAL_DIALOGS: dict[str, int] = {"train": 30, "val": 8, "test": 8}
@@ -247,8 +248,12 @@ class _VisDialState:
     coco_ids: _Ids
     own_ids: _Ids
     coco_images: int = 0
+    shared: Taker = NO_SHARING  # earlier sources' COCO photos, with a profile's sharing
 
     def train_image(self) -> tuple[int, _ImageSpec]:
+        reused = self.shared.take()
+        if reused is not None:
+            return int(reused.key), reused
         image_id = self.coco_ids.next()
         folder = "val2014" if self.rng.random() < _VAL2014_SHARE else "train2014"
         spec = self._spec(image_id, f"{folder}/COCO_{folder}_{image_id:012d}.jpg")
@@ -341,7 +346,11 @@ def write_visdial(
         coco_ids=_Ids(rng, VISDIAL_TRAIN_ID_BASE + rng.randint(1, 999), 5000),
         own_ids=_Ids(rng, rng.randint(1, 999), 3000),
     )
-    files = {s: _split_file(state, s, n * scale) for s, n in VISDIAL_DIALOGS.items()}
+    state.shared = run.taker(rng, "visdial", coco_2014)
+    files = {
+        s: _split_file(state, s, run.n(f"visdial/{s}", n * scale))
+        for s, n in VISDIAL_DIALOGS.items()
+    }
     counts = {f"visdial/{s}": len(f.dialogs) for s, f in files.items()}
     if bad_records:
         _write_truncated(run, files["train"])

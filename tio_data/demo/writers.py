@@ -13,7 +13,8 @@ import gzip
 import io
 import json
 import random
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
 from typing import Any, Self, TypeVar
@@ -21,8 +22,9 @@ from typing import Any, Self, TypeVar
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from tio_data.demo.photos import SYNTHETIC, DemoImages, Family, PhotoRenderer
-from tio_data.demo.scene import _ImageSpec, _random_size, _render
+from tio_data.demo.photos import PHOTO, SYNTHETIC, DemoImages, Family, PhotoRenderer
+from tio_data.demo.scene import _ImageSpec, _render
+from tio_data.demo.sharing import NO_SHARING, Accept, SharedImages, Taker
 
 _BATCH_ROWS = 128  # parquet rows buffered before a row group is written
 _OPENIMAGES_DIR = "openimages"  # the source folder whose images are OpenImages-sized
@@ -35,6 +37,11 @@ class _Run:
     Images go through :meth:`write_image`; with photo images (``style.photo``) they are
     rendered by ``renderer`` in worker processes while the records are written, so a caller
     that needs an image's bytes asks :meth:`image_bytes`, which waits for that file.
+
+    A profile run (:mod:`tio_data.demo.profile`) also sets ``counts`` (records per
+    ``"{source}/{split}"``, in place of the writers' defaults times ``scale``), ``shared``
+    (images reused across sources) and ``photo_every``/``photo_limit`` (every k-th image a
+    photo-like JPEG of real size, at most that many, in a tree of small ones).
     """
 
     root: Path
@@ -43,6 +50,23 @@ class _Run:
     renderer: PhotoRenderer | None = None
     files: int = 0
     images: int = 0
+    counts: Mapping[str, int] = field(default_factory=dict)
+    shared: SharedImages | None = None
+    photo_every: int = 0
+    photo_limit: int = 0
+    photos: int = 0
+    _sizes_drawn: int = 0
+    _photo_next: bool = False
+
+    def n(self, key: str, default: int) -> int:
+        """Records of ``"{source}/{split}"``: the profile's count, else ``default``."""
+        return self.counts.get(key, default)
+
+    def taker(self, rng: random.Random, consumer: str, accept: Accept) -> Taker:
+        """Earlier sources' images ``consumer`` may reuse (none without sharing)."""
+        if self.shared is None:
+            return NO_SHARING
+        return self.shared.taker(rng, consumer, accept)
 
     def path(self, rel: str) -> Path:
         """Path of a new output file (parents created); counts it as written."""
@@ -56,12 +80,23 @@ class _Run:
         cc_sbu_align; "openimages": OpenImages and InViG), drawn from the source's ``rng``."""
         if self.style.photo:
             return self.style.size(rng, family)
-        return _random_size(rng)
+        self._photo_next = False
+        if self.photo_every and self.photos < self.photo_limit:
+            self._sizes_drawn += 1
+            if self._sizes_drawn % self.photo_every == 1 or self.photo_every == 1:
+                self._photo_next = True
+                return PHOTO.size(rng, family)
+        return self.style.small_size(rng)
 
     def write_image(self, source_dir: str, spec: _ImageSpec) -> None:
         path = self.path(f"{source_dir}/{spec.rel_path}")
         self.images += 1
-        if self.renderer is None:
+        if self.shared is not None:
+            self.shared.add(source_dir, spec)
+        photo, self._photo_next = self._photo_next, False
+        if photo:
+            self.photos += 1
+        if self.renderer is None or not (self.style.photo or photo):
             path.write_bytes(_render(spec, self.seed))
         else:
             family: Family = "openimages" if source_dir == _OPENIMAGES_DIR else "coco"
