@@ -215,6 +215,7 @@ def write_demo_sources(
         shared=SharedImages(dict(share)) if share else None,
         photo_every=photo_every if photo_subset else 0,
         photo_limit=photo_limit,
+        bulk=counts is not None,
     )
     text = _demo_md(scale, seed, bad_records, images, None if sources is None else chosen)
     run.path(MARKER).write_text(text + (f"\n{note}\n" if note else ""), encoding="utf-8")

@@ -45,6 +45,8 @@ import random
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from tio_data.demo.bad_records import _reject
 from tio_data.demo.scene import CATEGORIES, _Ids, _ImageSpec, _random_objects
 from tio_data.demo.sharing import NO_SHARING, Taker, coco_2014
@@ -95,6 +97,7 @@ class _File:
     questions: _Texts
     answers: _Texts
     dialogs: list[dict[str, Any]]
+    bulk: np.random.Generator | None = None  # a profile tree's fast draws (see _options)
 
     @property
     def rel(self) -> str:
@@ -154,9 +157,21 @@ def _dialog(rng: random.Random, image: _ImageSpec, split: str) -> _Dialog:
 # --------------------------------------------------------------------------- JSON objects
 
 
-def _options(rng: random.Random, n_answers: int, answer: int | None) -> tuple[list[int], int]:
+def _options(
+    rng: random.Random, n_answers: int, answer: int | None, bulk: np.random.Generator | None
+) -> tuple[list[int], int]:
     """100 distinct answer indices and the position of ``answer`` among them (None: a test
-    round's options, without a known answer; the position is then meaningless)."""
+    round's options, without a known answer; the position is then meaningless).
+
+    ``bulk`` (a profile tree) draws them from numpy: ``random.sample`` would cost minutes at
+    VisDial's 1.2M rounds."""
+    if bulk is not None:
+        order = [i for i in bulk.permutation(n_answers).tolist() if i != answer]
+        if answer is None:
+            return order[:_OPTIONS], 0
+        gt = int(bulk.integers(_OPTIONS))
+        others = order[: _OPTIONS - 1]
+        return [*others[:gt], answer, *others[gt:]], gt
     if answer is None:
         return rng.sample(range(n_answers), _OPTIONS), 0
     others = rng.sample([i for i in range(n_answers) if i != answer], _OPTIONS - 1)
@@ -169,10 +184,10 @@ def _round_json(rng: random.Random, f: _File, q: int, a: int | None, last: bool)
     answer_options``); test rounds as the test file has them."""
     if f.split == "test":
         if last:
-            options, _ = _options(rng, len(f.answers.items), None)
+            options, _ = _options(rng, len(f.answers.items), None, f.bulk)
             return {"question": q, "answer_options": options}
         return {"answer": a, "question": q}
-    options, gt = _options(rng, len(f.answers.items), a)
+    options, gt = _options(rng, len(f.answers.items), a, f.bulk)
     return {"answer": a, "gt_index": gt, "question": q, "answer_options": options}
 
 
@@ -216,26 +231,36 @@ def _document(f: _File) -> tuple[str, list[int]]:
         "val": ("version", "data", "split"),
         "test": ("split", "version", "data"),
     }[f.split]
-    text, starts = "{", []
+    pieces: list[str] = []
+    starts: list[int] = []
+    size = 0
+
+    def put(piece: str) -> None:  # a list of pieces: += on one string is quadratic here
+        nonlocal size
+        pieces.append(piece)
+        size += len(piece)
+
+    put("{")
     for i, top in enumerate(top_order):
-        text += ", " * (i > 0) + f'"{top}": '
+        put(", " * (i > 0) + f'"{top}": ')
         if top != "data":
-            text += parts[top]
+            put(parts[top])
             continue
-        text += "{"
+        put("{")
         for j, key in enumerate(data_order):
-            text += ", " * (j > 0) + f'"{key}": '
+            put(", " * (j > 0) + f'"{key}": ')
             if key != "dialogs":
-                text += parts[key]
+                put(parts[key])
                 continue
-            text += "["
+            put("[")
             for k, d in enumerate(f.dialogs):
-                text += ", " * (k > 0)
-                starts.append(len(text))
-                text += json.dumps(d)
-            text += "]"
-        text += "}"
-    return text + "}", starts
+                put(", " * (k > 0))
+                starts.append(size)
+                put(json.dumps(d))
+            put("]")
+        put("}")
+    put("}")
+    return "".join(pieces), starts
 
 
 # --------------------------------------------------------------------------- images
@@ -281,6 +306,8 @@ def _split_file(state: _VisDialState, split: str, n: int) -> _File:
         image_id, image = state.train_image() if split == "train" else state.own_image(split)
         made.append((image_id, _dialog(state.rng, image, split)))
     f = _new_file(split, [d for _, d in made])
+    if state.run.bulk:
+        f.bulk = np.random.default_rng(state.rng.getrandbits(64))
     f.dialogs = [_dialog_json(state.rng, f, image_id, d) for image_id, d in made]
     return f
 

@@ -55,6 +55,7 @@ class _Run:
     photo_every: int = 0
     photo_limit: int = 0
     photos: int = 0
+    bulk: bool = False  # a profile tree: cheaper draws where the exact ones cost minutes
     _sizes_drawn: int = 0
     _photo_next: bool = False
 
