@@ -68,6 +68,7 @@ def build(args: argparse.Namespace) -> dict[str, Any]:
         executor=args.executor,
         overwrite=True,
         progress=False,
+        keep_work=args.keep_work,
     )
     seconds = time.perf_counter() - started
     manifest = result.manifest
@@ -187,6 +188,7 @@ def main() -> None:
     b.add_argument("--out", required=True)
     b.add_argument("--workers", type=int, default=1)
     b.add_argument("--executor", choices=("local", "ray"), default="local")
+    b.add_argument("--keep-work", action="store_true", help="keep OUT/.work (to measure it)")
     t = sub.add_parser("tar")
     t.add_argument("--members", required=True)
     t.add_argument("--blob", required=True)

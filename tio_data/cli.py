@@ -407,12 +407,36 @@ def make_demo_sources(
             "refcoco, visdial, llava, cc_sbu_align, openimages, coco_instances."
         ),
     ] = None,
+    profile: Annotated[
+        str | None,
+        typer.Option(
+            help="A named size instead of --scale: 'tio' is every source of TiO's mixture "
+            "at its published record counts (~790K records on ~175K thumbnails, photos "
+            "shared across sources), written once and cached (PROFILE.json)."
+        ),
+    ] = None,
+    fraction: Annotated[
+        float,
+        typer.Option(min=0.0001, max=1.0, help="With --profile: this share of every count."),
+    ] = 1.0,
+    photo_images: Annotated[
+        int,
+        typer.Option(
+            min=0,
+            help="With --profile: about this many photo-like JPEGs of real size, spread "
+            "over the tree, among the thumbnails.",
+        ),
+    ] = 0,
 ) -> None:
     """Write demo source trees of every source in their official layouts.
 
     Example: tio-data make-demo-sources demo/sources --scale 2
     Example: tio-data make-demo-sources demo/photos --photos --scale 20 --source guesswhat
+    Example: tio-data make-demo-sources /work/tmp/tio --profile tio --fraction 0.1
     """
+    if profile is not None:
+        _make_profile_sources(directory, profile, fraction, seed, photo_images)
+        return
     from tio_data.demo import DemoImages, write_demo_sources
 
     images = DemoImages(style="photo") if photos else DemoImages()
@@ -426,6 +450,38 @@ def make_demo_sources(
         console.print(f"  {name}: {n} records")
     if summary.planted_rejects:
         console.print(f"  planted bad records: {summary.planted_rejects}")
+
+
+def _make_profile_sources(
+    directory: Path, profile: str, fraction: float, seed: int, photos: int
+) -> None:
+    """make-demo-sources --profile: the cached profile tree, with a line per source."""
+    from tio_data.demo.profile import PROFILES, write_profile_sources
+
+    if profile not in PROFILES:
+        print_error(f"unknown profile {profile!r}: known profiles are {', '.join(PROFILES)}")
+        raise typer.Exit(2)
+
+    def progress(name: str, records: dict[str, int], images: int, seconds: float) -> None:
+        console.print(
+            f"  {name}: {sum(records.values()):,} records, {images:,} new images, {seconds:.1f} s"
+        )
+
+    started = time.perf_counter()
+    summary, cached = _run(
+        lambda: write_profile_sources(
+            directory, profile, fraction=fraction, seed=seed, photos=photos, progress=progress
+        )
+    )
+    total = sum(summary.records.values())
+    if cached:
+        console.print(f"up to date: {plain(directory)} (profile {profile}, fraction {fraction})")
+    else:
+        console.print(
+            f"wrote {summary.files:,} files ({summary.images:,} images, {summary.photos:,} "
+            f"photo-like) to {plain(directory)} in {time.perf_counter() - started:.1f} s"
+        )
+    console.print(f"  {total:,} records")
 
 
 @app.command()
