@@ -173,6 +173,7 @@ def write_demo_sources(
     photo_limit: int = 0,
     progress: Callable[[str, dict[str, int], int, float], None] | None = None,
     note: str = "",
+    variants: bool = True,
 ) -> DemoSummary:
     """Write a demo source tree under ``out_dir``; the same arguments give the same bytes.
 
@@ -189,7 +190,9 @@ def write_demo_sources(
     (per consumer source, the share of its new images taken from earlier sources, see
     :mod:`tio_data.demo.sharing`), ``photo_every``/``photo_limit`` (every k-th image, at most
     that many, a photo-like JPEG of real size), ``progress`` (called after each source with
-    its name, records, images and seconds) and ``note`` (appended to ``DEMO.md``).
+    its name, records, images and seconds), ``note`` (appended to ``DEMO.md``) and
+    ``variants=False`` (only the primary files: no ``variants/`` tree, which no recipe of
+    TiO's mixture reads).
     """
     if scale < 1:
         raise ValueError(f"scale must be >= 1, got {scale}")
@@ -216,6 +219,7 @@ def write_demo_sources(
         photo_every=photo_every if photo_subset else 0,
         photo_limit=photo_limit,
         bulk=counts is not None,
+        variants=variants,
     )
     text = _demo_md(scale, seed, bad_records, images, None if sources is None else chosen)
     run.path(MARKER).write_text(text + (f"\n{note}\n" if note else ""), encoding="utf-8")

@@ -232,6 +232,9 @@ class _GuessWhatSplitWriters(_Writers):
         super().__init__()
         self.primary_rel = _gw_primary_rel(split)
         self.primary = self.add(_GzipLines(run.path(self.primary_rel)))
+        self.variants = run.variants
+        if not self.variants:
+            return
         picture_rel = f"variants/guesswhat-picture/guesswhat.{split}.jsonl.gz"
         self.picture = self.add(_GzipLines(run.path(picture_rel)))
         hub_rel = f"variants/guesswhat-hub/data/{_HUB_SPLIT[split]}-00000-of-00001.parquet"
@@ -239,8 +242,9 @@ class _GuessWhatSplitWriters(_Writers):
 
     def write(self, game: _Game) -> None:
         self.primary.write(_dumps(_gw_image_record(game)))
-        self.picture.write(_dumps(_gw_picture_record(game)))
-        self.hub.write(_gw_hub_row(game))
+        if self.variants:
+            self.picture.write(_dumps(_gw_picture_record(game)))
+            self.hub.write(_gw_hub_row(game))
 
 
 def _guesswhat_split(

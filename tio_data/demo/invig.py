@@ -278,13 +278,16 @@ class _InvigSplitWriters(_Writers):
         shard = f"{split}-00000-of-00001.parquet"
         self.primary_rel = f"invig/data/{shard}"
         self.primary = self.add(_ParquetRows(run.path(self.primary_rel), INVIG_HUB1_SCHEMA))
+        self._candidates = split != "train"
+        self._queue: deque[tuple[_ImageSpec, list[_Ref]]] = deque()
+        self.variants = run.variants
+        if not self.variants:
+            return
         hub2, hub3 = (run.path(f"variants/invig-hub-v{v}/data/{shard}") for v in (2, 3))
         self.hub2 = self.add(_ParquetRows(hub2, INVIG_HUB2_SCHEMA))
         self.hub3 = self.add(_ParquetRows(hub3, INVIG_HUB3_SCHEMA))
         raw_split = _RAW_SPLIT[split]
         self.raw = self.add(_JsonLines(run.path(f"variants/invig-raw/{raw_split}.jsonl")))
-        self._candidates = split != "train"
-        self._queue: deque[tuple[_ImageSpec, list[_Ref]]] = deque()
 
     def write(self, image: _ImageSpec, refs: list[_Ref]) -> None:
         self._queue.append((image, refs))
@@ -296,6 +299,10 @@ class _InvigSplitWriters(_Writers):
             self._emit(*self._queue.popleft())
 
     def _emit(self, image: _ImageSpec, refs: list[_Ref]) -> None:
+        if not self.variants:
+            for ref in refs:
+                self.primary.write(_invig_hub1_row(ref))
+            return
         image_bytes = self._run.image_bytes(IMAGE_DIR, image)
         for ref in refs:
             self.primary.write(_invig_hub1_row(ref))

@@ -238,6 +238,8 @@ def write_openimages(
         if split == "train":
             train_specs = specs
     for folder, (names, release) in _TREES.items():
+        if not run.variants and folder != IMAGE_DIR:
+            continue
         for split in SPLITS:
             text = "\n".join([HEADER, *lines[split]]) + "\n"
             run.path(f"{folder}/{_BOX_FILE[names][split]}").write_text(text, encoding="utf-8")

@@ -38,7 +38,7 @@ from tio_data.demo import DemoSummary, write_demo_sources
 from tio_data.demo.photos import DemoImages
 from tio_data.demo.tree import PROFILE_MARKER
 
-GENERATOR_FORMAT = 1
+GENERATOR_FORMAT = 2
 """Bumped whenever a profile tree's bytes change for the same arguments: a cached tree of
 another format is rewritten."""
 
@@ -190,6 +190,7 @@ def write_profile_sources(
         photo_every=max(1, expected // photos) if photos else 0,
         photo_limit=photos,
         progress=progress,
+        variants=False,
         note=(
             f"Profile `{profile.name}` at fraction {fraction}: the record counts of "
             f"`tio_data.demo.profile`, photos shared across sources, thumbnails "

@@ -414,7 +414,10 @@ def write_refcoco(
     unc = [_ref_dict(r) for r in refcoco]
     instances = _instances(images)
     good_pickle = _pickle(unc)
-    hub_rows = {split: [_hub_row(r) for r in refcoco if r.split == split] for split in _HUB_SPLIT}
+    hub_rows = {
+        split: [_hub_row(r) for r in refcoco if r.split == split and run.variants]
+        for split in _HUB_SPLIT
+    }
     if bad_records:
         template = next(r for r in refcoco if r.split == "train" and r.image is train_images[0])
         planted = _plant_refs(ids, template, len(unc), max(r.ref_id for r in refcoco) + 1)
@@ -434,7 +437,7 @@ def write_refcoco(
     google = [_ref_dict(r, _GOOGLE_SPLIT[r.split]) for r in refcocog]
     umd = [_ref_dict(r) for r in refcocog]
     _write_refer(run, "refcoco/refcocog", {"umd": umd, "google": google}, _instances(g_images))
-    for split, rows in hub_rows.items():
+    for split, rows in hub_rows.items() if run.variants else ():
         path = run.path(f"{HUB_DIR}/data/{_HUB_SPLIT[split]}-00000-of-00001.parquet")
         writer = _ParquetRows(path, REFCOCO_HUB_SCHEMA)
         for row in rows:

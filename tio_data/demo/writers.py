@@ -56,6 +56,7 @@ class _Run:
     photo_limit: int = 0
     photos: int = 0
     bulk: bool = False  # a profile tree: cheaper draws where the exact ones cost minutes
+    variants: bool = True  # the other formats of a source (variants/); a profile has none
     _sizes_drawn: int = 0
     _photo_next: bool = False
 
