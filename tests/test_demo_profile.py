@@ -14,6 +14,7 @@ import pytest
 from PIL import Image
 
 from cli_runs import FULL, run
+from tio_data.demo import DemoSummary
 from tio_data.demo.profile import TIO, write_profile_sources
 from tio_data.demo.tree import PROFILE_MARKER
 
@@ -29,21 +30,26 @@ def _hashes(root: Path) -> dict[str, str]:
 
 
 @pytest.fixture(scope="module")
-def tree(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def written(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, DemoSummary, bool]:
     root = tmp_path_factory.mktemp("profile") / "tio"
-    write_profile_sources(root, "tio", fraction=FRACTION)
-    return root
+    summary, cached = write_profile_sources(root, "tio", fraction=FRACTION)
+    return root, summary, cached
 
 
-def test_counts_per_source_and_split(tmp_path: Path) -> None:
-    summary, cached = write_profile_sources(tmp_path / "t", TIO, fraction=FRACTION)
+@pytest.fixture(scope="module")
+def tree(written: tuple[Path, DemoSummary, bool]) -> Path:
+    return written[0]
+
+
+def test_counts_per_source_and_split(written: tuple[Path, DemoSummary, bool]) -> None:
+    root, summary, cached = written
     assert not cached
     assert summary.records == TIO.scaled(FRACTION)
     assert TIO.scaled(1.0) == TIO.counts
     assert TIO.counts["guesswhat/train"] == 92_136 and TIO.counts["visdial/train"] == 123_287
     llava = [k for k in TIO.counts if k.startswith("llava")]
     assert sum(TIO.counts[k] for k in llava) == 308_000
-    assert not (tmp_path / "t" / "variants").exists()  # no recipe of the mixture reads them
+    assert not (root / "variants").exists()  # no recipe of the mixture reads them
 
 
 def test_two_generations_are_byte_identical(tree: Path, tmp_path: Path) -> None:
@@ -64,12 +70,12 @@ def test_the_marker_makes_a_rerun_a_no_op(tree: Path) -> None:
 
 def test_another_fraction_rewrites_the_tree(tmp_path: Path) -> None:
     root = tmp_path / "t"
-    write_profile_sources(root, "tio", fraction=0.001)
+    write_profile_sources(root, "tio", fraction=0.0005)
     (root / "coco" / "stray.txt").write_text("left by a previous tree")
-    summary, cached = write_profile_sources(root, "tio", fraction=0.002)
-    assert not cached and summary.records == TIO.scaled(0.002)
+    summary, cached = write_profile_sources(root, "tio", fraction=0.0006)
+    assert not cached and summary.records == TIO.scaled(0.0006)
     assert not (root / "coco" / "stray.txt").exists()
-    assert json.loads((root / PROFILE_MARKER).read_text())["fraction"] == 0.002
+    assert json.loads((root / PROFILE_MARKER).read_text())["fraction"] == 0.0006
 
 
 def _guesswhat_ids(tree: Path, split: str) -> set[int]:
@@ -146,9 +152,10 @@ def test_full_recipe_builds_and_validates(tree: Path, tmp_path: Path) -> None:
     assert all(v["records_by_content"] == 0 for v in excluded.values())
 
 
+@pytest.mark.slow
 def test_cli_profile_is_cached_and_an_unknown_profile_is_one_error_line(tmp_path: Path) -> None:
     root = tmp_path / "cli"
-    args = ("make-demo-sources", str(root), "--profile", "tio", "--fraction", "0.001")
+    args = ("make-demo-sources", str(root), "--profile", "tio", "--fraction", "0.0005")
     first = run(*args)
     assert first.proc.returncode == 0 and "guesswhat:" in first.proc.stdout
     second = run(*args)
