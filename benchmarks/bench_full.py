@@ -126,6 +126,9 @@ def measured(cmd: list[str], log: Path) -> dict[str, Any]:
         "result": json.loads(lines[-1]) if lines else None,
         "rss_driver_mib": round(driver["mib"], 1),
         "rss_wait4_mib": round(usage.ru_maxrss / 1024, 1),
+        # CPU of the child and of the children it waited for (pool workers): less inflated
+        # by the machine's other load than the wall time
+        "cpu_seconds": round(usage.ru_utime + usage.ru_stime, 1),
         "rss_others_mib": sorted((round(p["mib"], 1) for p in peaks.values()), reverse=True),
         "tail": text.splitlines()[-3:],
     }
@@ -222,6 +225,7 @@ def generate(work: Path, fraction: float, photos: int) -> dict[str, Any]:
         "fraction": fraction,
         "photos": photos,
         "seconds": run["seconds"],
+        "cpu_seconds": run["cpu_seconds"],
         "rss_mib": max(run["rss_driver_mib"], *run["rss_others_mib"], 0.0),
         "disk_mib": disk_mib(sources),
         "images": done["images"],
@@ -259,6 +263,7 @@ def build(work: Path, name: str, keep_outputs: bool) -> dict[str, Any]:
         "workers": workers,
         "storage": storage,
         "seconds": round(child["seconds"], 2),
+        "cpu_seconds": run["cpu_seconds"],
         "stage_seconds": stages,
         "rss_driver_mib": run["rss_driver_mib"],
         "rss_driver_vmhwm_mib": child["rss_self_mb"],
@@ -288,8 +293,11 @@ def build(work: Path, name: str, keep_outputs: bool) -> dict[str, Any]:
 def identical(a: dict[str, Any], b: dict[str, Any]) -> str:
     if a["hashes"] == b["hashes"]:
         return f"yes ({len(a['hashes'])} files)"
-    differ = sorted(k for k in a["hashes"].keys() | b["hashes"].keys() if
-                    a["hashes"].get(k) != b["hashes"].get(k))
+    differ = sorted(
+        k
+        for k in a["hashes"].keys() | b["hashes"].keys()
+        if a["hashes"].get(k) != b["hashes"].get(k)
+    )
     return f"no: {len(differ)} files differ ({', '.join(differ[:3])}...)"
 
 
@@ -297,17 +305,19 @@ def markdown(gen: dict[str, Any], builds: dict[str, dict[str, Any]], info: dict[
     lines = [
         f"Profile `tio` at fraction {info['fraction']}: {gen['records']:,} records, "
         f"{gen['images']:,} images ({gen['disk_mib']:,.0f} MiB); generated in "
-        f"{gen['seconds']:.0f} s, peak RSS {gen['rss_mib']:,.0f} MiB.",
+        f"{gen['seconds']:.0f} s wall, {gen.get('cpu_seconds', float('nan')):.0f} s CPU, "
+        f"peak RSS {gen['rss_mib']:,.0f} MiB.",
         "",
-        "| build | wall s | scan | images | write | driver | peak RSS driver / workers MiB "
-        "| work MiB | output MiB | samples | valid |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| build | wall s | CPU s | scan | images | write | driver | peak RSS driver / workers "
+        "MiB | work MiB | output MiB | samples | valid |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, b in builds.items():
         st = b["stage_seconds"]
         workers = ", ".join(f"{x:.0f}" for x in b["rss_workers_mib"]) or "-"
         lines.append(
-            f"| {name} | {b['seconds']:.0f} | {st.get('scan', 0):.0f} | {st.get('images', 0):.0f} "
+            f"| {name} | {b['seconds']:.0f} | {b.get('cpu_seconds', float('nan')):.0f} "
+            f"| {st.get('scan', 0):.0f} | {st.get('images', 0):.0f} "
             f"| {st.get('write', 0):.0f} | {st['driver']:.0f} | {b['rss_driver_mib']:.0f} / "
             f"{workers} | {b['work_mib']:,.0f} | {b['output_mib']:,.0f} | {b['samples']:,} "
             f"| {'yes' if b['valid'] else 'NO'} |"

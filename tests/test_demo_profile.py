@@ -11,9 +11,9 @@ import pickle
 from pathlib import Path
 
 import pytest
+from cli_runs import FULL, run
 from PIL import Image
 
-from cli_runs import FULL, run
 from tio_data.demo import DemoSummary
 from tio_data.demo.profile import TIO, write_profile_sources
 from tio_data.demo.tree import PROFILE_MARKER
@@ -94,12 +94,17 @@ def test_photos_are_shared_across_sources_as_in_the_real_data(tree: Path) -> Non
     refcoco = _refcoco_ids(tree, "refcoco", "unc")
     refcocog = _refcoco_ids(tree, "refcocog", "umd")
     assert guesswhat & refcoco and guesswhat & refcocog
-    visdial = {d["image_id"] for d in json.loads((tree / "visdial/visdial_1.0_train.json")
-                                                   .read_text())["data"]["dialogs"]}
+    visdial = {
+        d["image_id"]
+        for d in json.loads((tree / "visdial/visdial_1.0_train.json").read_text())["data"][
+            "dialogs"
+        ]
+    }
     assert visdial & guesswhat and visdial & refcoco
     assert visdial & guesswhat_eval  # VisDial's training dialogs on evaluation images: excluded
-    llava = {int(item["id"]) for item in json.loads((tree / "llava/conversation_58k.json")
-                                                     .read_text())}
+    llava = {
+        int(item["id"]) for item in json.loads((tree / "llava/conversation_58k.json").read_text())
+    }
     assert llava & visdial and llava & guesswhat
     import pyarrow.parquet as pq
 
@@ -138,8 +143,17 @@ def test_a_photo_subset(tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_full_recipe_builds_and_validates(tree: Path, tmp_path: Path) -> None:
     out = tmp_path / "out"
-    build = run("build", "--recipe", str(FULL), "--sources", str(tree), "--out", str(out),
-                "--no-progress", timeout=900)
+    build = run(
+        "build",
+        "--recipe",
+        str(FULL),
+        "--sources",
+        str(tree),
+        "--out",
+        str(out),
+        "--no-progress",
+        timeout=900,
+    )
     assert build.proc.returncode == 0, build.proc.stderr[-2000:]
     assert run("validate", str(out)).proc.returncode == 0
     manifest = json.loads((out / "manifest.json").read_text())

@@ -89,8 +89,7 @@ class DemoImages:
     def __post_init__(self) -> None:
         if self.style not in ("synthetic", "thumbnail", "photo"):
             raise ValueError(
-                "DemoImages.style must be 'synthetic', 'thumbnail' or 'photo', "
-                f"got {self.style!r}"
+                f"DemoImages.style must be 'synthetic', 'thumbnail' or 'photo', got {self.style!r}"
             )
         w, h = self.coco_size
         lo, hi = self.openimages_long_side
