@@ -42,6 +42,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import random
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -213,8 +214,9 @@ def _new_file(split: str, dialogs: list[_Dialog]) -> _File:
     return f
 
 
-def _document(f: _File) -> tuple[str, list[int]]:
-    """The document's text in the split's key order, and where each dialog starts in it."""
+def _pieces(f: _File) -> Iterator[tuple[str, bool]]:
+    """The document's text in the split's key order, piece by piece (True: the piece is a
+    dialog), so that a train document of 123K dialogs is written without being held whole."""
     parts = {
         "version": json.dumps("1.0"),
         "split": json.dumps(_DOCUMENT_SPLIT[f.split]),
@@ -231,35 +233,37 @@ def _document(f: _File) -> tuple[str, list[int]]:
         "val": ("version", "data", "split"),
         "test": ("split", "version", "data"),
     }[f.split]
+    yield "{", False
+    for i, top in enumerate(top_order):
+        yield ", " * (i > 0) + f'"{top}": ', False
+        if top != "data":
+            yield parts[top], False
+            continue
+        yield "{", False
+        for j, key in enumerate(data_order):
+            yield ", " * (j > 0) + f'"{key}": ', False
+            if key != "dialogs":
+                yield parts[key], False
+                continue
+            yield "[", False
+            for k, d in enumerate(f.dialogs):
+                yield ", " * (k > 0), False
+                yield json.dumps(d), True
+            yield "]", False
+        yield "}", False
+    yield "}", False
+
+
+def _document(f: _File) -> tuple[str, list[int]]:
+    """The document's text, and where each dialog starts in it."""
     pieces: list[str] = []
     starts: list[int] = []
-    size = 0
-
-    def put(piece: str) -> None:  # a list of pieces: += on one string is quadratic here
-        nonlocal size
+    size = 0  # a list of pieces joined once: += on one string is quadratic here
+    for piece, dialog in _pieces(f):
+        if dialog:
+            starts.append(size)
         pieces.append(piece)
         size += len(piece)
-
-    put("{")
-    for i, top in enumerate(top_order):
-        put(", " * (i > 0) + f'"{top}": ')
-        if top != "data":
-            put(parts[top])
-            continue
-        put("{")
-        for j, key in enumerate(data_order):
-            put(", " * (j > 0) + f'"{key}": ')
-            if key != "dialogs":
-                put(parts[key])
-                continue
-            put("[")
-            for k, d in enumerate(f.dialogs):
-                put(", " * (k > 0))
-                starts.append(size)
-                put(json.dumps(d))
-            put("]")
-        put("}")
-    put("}")
     return "".join(pieces), starts
 
 
@@ -387,7 +391,9 @@ def write_visdial(
                 rejects.append(_reject(_SOURCE, f.rel, reason, row=len(f.dialogs)))
                 f.dialogs.append(dialog)
     for f in files.values():
-        run.path(f.rel).write_text(_document(f)[0], encoding="utf-8")
+        with run.path(f.rel).open("w", encoding="utf-8") as fh:
+            for piece, _ in _pieces(f):
+                fh.write(piece)
     return counts
 
 
