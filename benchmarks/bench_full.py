@@ -308,8 +308,8 @@ def markdown(gen: dict[str, Any], builds: dict[str, dict[str, Any]], info: dict[
         f"{gen['seconds']:.0f} s wall, {gen.get('cpu_seconds', float('nan')):.0f} s CPU, "
         f"peak RSS {gen['rss_mib']:,.0f} MiB.",
         "",
-        "| build | wall s | CPU s | scan | images | write | driver | peak RSS driver / workers "
-        "MiB | work MiB | output MiB | samples | valid |",
+        "| build | wall s | CPU s | scan | images | write | driver | peak RSS MiB, driver / pool "
+        "processes | work MiB | output MiB | samples | valid |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, b in builds.items():
@@ -329,7 +329,7 @@ def markdown(gen: dict[str, Any], builds: dict[str, dict[str, Any]], info: dict[
         lines += [
             "",
             "| source | read | excluded (eval image) | used | train records | train samples "
-            "| paper samples |",
+            "| paper samples (full corpus) |",
             "|---|---|---|---|---|---|---|",
         ]
         paper = {row["source"]: row for row in first["paper_table"]}
