@@ -411,7 +411,7 @@ def make_demo_sources(
         str | None,
         typer.Option(
             help="A named size instead of --scale: 'tio' is every source of TiO's mixture "
-            "at its published record counts (~790K records on ~175K thumbnails, photos "
+            "at its published record counts (~777K records on ~175K thumbnails, photos "
             "shared across sources), written once and cached (PROFILE.json)."
         ),
     ] = None,
