@@ -1,28 +1,11 @@
 """Demo trees of a named size: ``tio`` is every source of TiO's mixture at its published size.
 
-Why this exists: the demo's ``scale`` multiplies small counts, so no scale gives the sizes of
-the real sources (92K GuessWhat?! games, 123K VisDial dialogs, 3 x 42K RefCOCO refs, 308K LLaVA
-conversations, ...), nor their mix of photos shared across sources; a build's cost at TiO's
-size was only ever extrapolated. A profile is a set of per-source, per-split record counts
-and of sharing shares fed to the same writers (:func:`tio_data.demo.write_demo_sources`), not
-a second generator. The counts are the published ones (``../shared/spec/acquisition.md``,
-the hub copies' split sizes; TiO's notes in ``tio-prompts.md`` §5 for LLaVA's four files:
-150K + 58K + 77K + 23K = 308K); ``fraction`` scales every count for tests and quick runs.
-
-The sharing mimics the real corpus: RefCOCO's and RefCOCOg's images are mostly GuessWhat?!'s
-COCO train2014 photos; VisDial's 123K train dialogs cover COCO 2014 (every earlier COCO photo,
-then new ones); LLaVA's COCO 2017 images are nearly all earlier COCO 2014 photos (found under
-their 2014 names); a share of the OpenImages detection images are InViG's. Evaluation images
-of one source thus sit in other sources' training data, so the build's cross-source exclusion
-removes records, as it did for TiO (VisDial 123K -> 103K).
-
-Images are thumbnails (``DemoImages(style="thumbnail")``, 1-3 KB JPEGs): the corpus at real
-sizes would not fit this disk as per-sample shards. ``photos`` turns about that many of them,
-spread evenly over the tree, into photo-like JPEGs of real sizes (:mod:`tio_data.demo.photos`).
-
-The tree is written once: :data:`PROFILE_MARKER` (``PROFILE.json``), written last, holds the
-profile, fraction, seed, photos, the tool's version and what was written; a rerun with the
-same arguments finds it and returns at once. Same arguments, same bytes.
+``scale`` only multiplies small counts; a profile feeds the same writers per-source, per-split
+record counts (the hub copies' split sizes of ``../shared/spec/acquisition.md``; TiO's notes for
+LLaVA's four files) and the shares of photos reused across sources
+(:mod:`tio_data.demo.sharing`), with thumbnails for images (a few of real size on request).
+The tree is written once: ``PROFILE.json``, written last, names what it holds, and a rerun
+with the same arguments finds it and writes nothing. Same arguments, same bytes.
 """
 
 from __future__ import annotations
@@ -31,12 +14,14 @@ import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from tio_data import __version__
-from tio_data.demo import DemoSummary, write_demo_sources
 from tio_data.demo.photos import DemoImages
 from tio_data.demo.tree import PROFILE_MARKER
+
+if TYPE_CHECKING:  # the package imports every module of it at its start: no cycle at runtime
+    from tio_data.demo import DemoSummary
 
 GENERATOR_FORMAT = 2
 """Bumped whenever a profile tree's bytes change for the same arguments: a cached tree of
@@ -130,6 +115,8 @@ def cached_summary(
     out_dir: Path, profile: DemoProfile, fraction: float, seed: int, photos: int
 ) -> DemoSummary | None:
     """What a complete tree of these arguments under ``out_dir`` holds, or None."""
+    from tio_data.demo import DemoSummary
+
     marker = Path(out_dir) / PROFILE_MARKER
     if not marker.is_file():
         return None
@@ -174,6 +161,8 @@ def write_profile_sources(
         raise ValueError(f"fraction must be in (0, 1], got {fraction}")
     if photos < 0:
         raise ValueError(f"photos must be >= 0, got {photos}")
+    from tio_data.demo import write_demo_sources
+
     cached = cached_summary(out_dir, profile, fraction, seed, photos)
     if cached is not None:
         return cached, True

@@ -1,14 +1,11 @@
 """Photos shared across sources, as real data shares them: a source reuses earlier sources' images.
 
-Why this exists: in the real corpus one COCO photo is a GuessWhat?! game, a RefCOCO ref, a
-VisDial dialog and a LLaVA conversation at once, and InViG's images are OpenImages images; the
-build's cross-source exclusion (an evaluation image leaves every source's training split) and
-its image dedup only do real work on such a tree. Each source writes its images in its own
-seeded stream; with sharing on (a TiO-size profile, :mod:`tio_data.demo.profile`), every image
-written is registered here, and a later source, instead of drawing a new image, takes an
-earlier one with probability ``share`` (its own, never the same one twice).
-
-With sharing off no random number is drawn, so the default demo trees are unchanged.
+In the real corpus one COCO photo is a GuessWhat?! game, a RefCOCO ref, a VisDial dialog and a
+LLaVA conversation at once, and InViG's images are OpenImages images: the build's cross-source
+exclusion and its image dedup only do real work on such a tree. With sharing on (a profile,
+:mod:`tio_data.demo.profile`) every image written is registered here and a later source takes
+an earlier one (each once) instead of drawing a new one; with sharing off nothing is drawn,
+so the default trees are unchanged.
 """
 
 from __future__ import annotations

@@ -1,30 +1,8 @@
-"""Loaders for trainers: a build's samples decoded, with their target box in the frame
-of the image they come with.
-
-Every loader yields the same item, for either storage mode (grouped shards are expanded
-by :mod:`tio_data.outputs.shard_reader`)::
-
-    {"__key__": sample key, "__url__": its shard,
-     "image": PIL RGB image (resized when asked),
-     "json": the Sample as a dict (schemas/sample.schema.json),
-     "box": the target box, pixel xyxy floats in ``image``'s frame, or None (no target)}
-
-* :func:`wds_pipeline`: a webdataset pipeline over a split's shards.
-* :func:`torch_dataset`: a torch ``IterableDataset``
-  (:class:`tio_data.outputs.shard_reader.ShardSamples`) that splits the shards over
-  DataLoader workers and ranks, and splits by item when there are fewer shards than
-  workers x ranks, so every sample comes exactly once and no worker fails for want of a
-  shard. :func:`collate_samples` batches its items.
-* :func:`wids_dataset`: random access by index through the split's wids index
-  (``{split}.wids.json``); an index is a tar item: a sample, or with ``storage: grouped``
-  an image group (then ``json`` is the ImageGroup and ``boxes`` its samples' boxes).
-
-``resize`` resizes to TiO's input, :data:`TIO_INPUT_SIZE`: TiO's image processor warps
-every image to 512 x 512 with Pillow's bicubic filter (``T.Resize((512, 512),
-BICUBIC)`` in ``ofa_invig/common.py``; its ``preprocessor_config.json`` says
-``shortest_edge: 512``, which ConvNeXt's processor also warps to a square at 384 and
-above). The box is scaled with :func:`tio_data.core.boxes.scale_box` (x by w'/w, y by h'/h);
-the location tokens in the texts are normalized and do not change.
+"""Loaders for trainers: a build's samples decoded, with their target box in the frame of
+the image they come with, for either storage mode (:func:`decode_sample` says the item):
+a webdataset pipeline (:func:`wds_pipeline`), a torch ``IterableDataset`` that gives every
+sample exactly once over workers and ranks (:func:`torch_dataset`, batched by
+:func:`collate_samples`), and random access by index (:func:`wids_dataset`).
 """
 
 from __future__ import annotations
@@ -35,7 +13,7 @@ import json
 import os
 import stat
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -45,6 +23,7 @@ from PIL import Image
 from tio_data.core.boxes import BoxTuple, scale_box
 from tio_data.outputs.build_folder import image_header_problem, load_build_manifest, read_build_text
 from tio_data.outputs.dataset_card import wids_index_name
+from tio_data.outputs.names import MANIFEST
 from tio_data.outputs.shard_reader import missing_split_text, sample_pipeline
 
 TIO_INPUT_SIZE = (512, 512)  # (width, height) of TiO's image input, pixels
@@ -121,23 +100,29 @@ def _json(item: dict[str, Any]) -> dict[str, Any]:
 
 def decode_sample(item: dict[str, Any], *, resize: Size = None) -> dict[str, Any]:
     """A raw per-sample item (``jpg`` and ``json`` bytes, as a per-sample shard or
-    :func:`tio_data.outputs.shard_reader.expand_groups` gives it) as a loader item (module
-    docstring)."""
+    :func:`tio_data.outputs.shard_reader.expand_groups` gives it) as a loader item.
+
+    Every loader yields the same item, for either storage mode (grouped shards are expanded
+    by :mod:`tio_data.outputs.shard_reader`)::
+
+        {"__key__": sample key, "__url__": its shard,
+         "image": PIL RGB image (resized when asked),
+         "json": the Sample as a dict (schemas/sample.schema.json),
+         "box": the target box, pixel xyxy floats in ``image``'s frame, or None (no target)}
+
+    ``resize`` resizes to TiO's input, :data:`TIO_INPUT_SIZE`: TiO's image processor warps
+    every image to 512 x 512 with Pillow's bicubic filter (``T.Resize((512, 512),
+    BICUBIC)`` in ``ofa_invig/common.py``; its ``preprocessor_config.json`` says
+    ``shortest_edge: 512``, which ConvNeXt's processor also warps to a square at 384 and
+    above). The box is scaled with :func:`tio_data.core.boxes.scale_box` (x by w'/w, y by h'/h);
+    the location tokens in the texts are normalized and do not change.
+    """
     sample = _json(item)
     if "samples" in sample:
         raise LoaderError(
             f"{_where(item)}: an image group: expand it first (tio_data.outputs.shard_reader)"
         )
-    size = _size(resize)
-    image = _decode_image(item, sample["image"])
-    frame = image.size
-    return {
-        "__key__": item.get("__key__"),
-        "__url__": item.get("__url__"),
-        "image": _resized(image, size),
-        "json": sample,
-        "box": _box(sample, frame, size),
-    }
+    return _decoded(item, sample, resize, box=lambda frame, size: _box(sample, frame, size))
 
 
 def decode_group(item: dict[str, Any], *, resize: Size = None) -> dict[str, Any]:
@@ -146,15 +131,31 @@ def decode_group(item: dict[str, Any], *, resize: Size = None) -> dict[str, Any]
     group = _json(item)
     if "samples" not in group:
         raise LoaderError(f"{_where(item)}: not an image group")
+    return _decoded(
+        item,
+        group,
+        resize,
+        boxes=lambda frame, size: [_box(s, frame, size) for s in group["samples"]],
+    )
+
+
+def _decoded(
+    item: dict[str, Any],
+    value: dict[str, Any],
+    resize: Size,
+    **boxes: Callable[[tuple[int, int], tuple[int, int] | None], Any],
+) -> dict[str, Any]:
+    """The loader item of a sample or an image group: its image decoded (and resized),
+    its JSON, and its box field(s) (``box`` or ``boxes``) in the image's final frame."""
     size = _size(resize)
-    image = _decode_image(item, group["image"])
+    image = _decode_image(item, value["image"])
     frame = image.size
     return {
         "__key__": item.get("__key__"),
         "__url__": item.get("__url__"),
         "image": _resized(image, size),
-        "json": group,
-        "boxes": [_box(s, frame, size) for s in group["samples"]],
+        "json": value,
+        **{name: make(frame, size) for name, make in boxes.items()},
     }
 
 
@@ -331,7 +332,7 @@ def wids_dataset(out: str | Path, split: str, *, resize: Size = None) -> Any:
 
     index = Path(out) / wids_index_name(split)
     if not index.is_file():
-        if (Path(out) / "manifest.json").is_file():
+        if (Path(out) / MANIFEST).is_file():
             raise FileNotFoundError(f"{index}: no wids index: {missing_split_text(out, split)}")
         raise FileNotFoundError(f"{index}: no wids index (is {out} a finished build?)")
     _check_wids_index(Path(out), split)

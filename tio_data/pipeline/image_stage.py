@@ -1,24 +1,8 @@
-"""Stage 2, images: verify, transform and encode each distinct image once.
-
-Between the scan and the draw. Its work is every distinct image (by the sha256 of the
-source bytes) of every record a recipe split may draw from: the plan's pools (records of
-that split, first seen, not excluded as evaluation images). Images of records no split
-can draw (an evaluation split that is not an output, a source the recipe keeps only for
-its evaluation images) are never decoded. It runs before the draw, not after it, so that
-a record whose image is refused is a reject at its record's position and leaves its pool
-before ``n = int(p * count)`` is taken: TiO's totals (multiples of 512) hold, with no
-shortfall.
-
-The driver lists the work (``wanted.arrow``: one row per distinct image, the first record
-that shows it giving the path, sorted by sha256); the tasks are fixed slices of that list
-(:data:`IMAGES_PER_TASK`), so their outputs do not depend on the number of workers. Each
-task reads an image, checks its bytes are those the scan hashed, verifies it (a full or
-reduced-size decode, or the header alone: ``images.verify``), applies EXIF orientation
-and colour conversion, optionally resizes, encodes once
-(:func:`tio_data.core.images.prepare_shard_image`), and appends the JPEG to its pack file,
-with an index row (offset, length, sha256, sizes) or the reason it was refused. The
-driver then merges the task indexes into one table, sorted by source sha256, that the
-write stage looks images up in: writing a shard only copies bytes.
+"""Stage 2 of 5 (scan, images, plan, write, finalize), images: verify, transform and encode
+each distinct image once. It runs before the draw, on the images of every record a split
+may draw from, so that a record whose image is refused is a reject at its own position
+and leaves its pool before ``n = int(p * count)`` is taken: TiO's totals hold, with no
+shortfall, and writing a shard only copies bytes.
 """
 
 from __future__ import annotations
@@ -38,6 +22,7 @@ from tio_data.core.images import (
     ImageError,
     ImageInfo,
     ImageTransform,
+    ShardImage,
     embedded_path,
     prepare_shard_image,
     read_image,
@@ -84,7 +69,19 @@ INDEX_SCHEMA = pa.schema(
 
 def list_wanted(ctx: BuildContext, a: Analysis) -> int:
     """Write ``wanted.arrow`` from the pools of ``a`` (the plan's own analysis), once: a
-    rerun reuses it; returns the number of tasks."""
+    rerun reuses it; returns the number of tasks.
+
+    The driver lists the work (``wanted.arrow``: one row per distinct image, the first record
+    that shows it giving the path, sorted by sha256); the tasks are fixed slices of that list
+    (:data:`IMAGES_PER_TASK`), so their outputs do not depend on the number of workers. Each
+    task reads an image, checks its bytes are those the scan hashed, verifies it (a full or
+    reduced-size decode, or the header alone: ``images.verify``), applies EXIF orientation
+    and colour conversion, optionally resizes, encodes once
+    (:func:`tio_data.core.images.prepare_shard_image`), and appends the JPEG to its pack file,
+    with an index row (offset, length, sha256, sizes) or the reason it was refused. The
+    driver then merges the task indexes into one table, sorted by source sha256, that the
+    write stage looks images up in: writing a shard only copies bytes.
+    """
     wd = ctx.workdir
     if not wd.images_wanted.exists():
         pools = pool_rows(ctx, a)
@@ -138,7 +135,6 @@ def run_image_task(ctx: BuildContext, index: int) -> int:
         return read_arrow(wd.image_index_part(index)).num_rows
     wanted = read_arrow(wd.images_wanted).slice(index * IMAGES_PER_TASK, IMAGES_PER_TASK)
     transform = ImageTransform.from_spec(ctx.recipe.images)
-    limits = ctx.recipe.limits
     rows: list[dict[str, Any]] = []
     pack_path = wd.image_pack(index)
     tmp = tmp_path(pack_path)
@@ -146,33 +142,8 @@ def run_image_task(ctx: BuildContext, index: int) -> int:
     with open(tmp, "wb") as pack:
         for w in wanted.to_pylist():
             sha = w["image_sha256"]
-            if w["image_path"] is not None:
-                path = ctx.sources_root / w["image_path"]
-            else:
-                path = embedded_path(wd.images, w["image_embedded"] or "")
-            oriented = (w["image_width"], w["image_height"])
-            stored = oriented_size(*oriented, w["image_orientation"])  # its own inverse
             try:
-                data = read_image(path, max_bytes=limits.max_image_bytes)
-                if hashlib.sha256(data).hexdigest() != sha:
-                    raise ImageError("image_changed", "the file changed since the scan read it")
-                scanned = ImageInfo(
-                    format=w["image_format"],
-                    width=stored[0],
-                    height=stored[1],
-                    orientation=w["image_orientation"],
-                    mode=w["image_mode"],
-                    sha256=sha,
-                )
-                shard = prepare_shard_image(
-                    data, scanned=scanned, transform=transform, max_pixels=limits.max_image_pixels
-                )
-                if (shard.source_width, shard.source_height) != oriented:
-                    raise ImageError(
-                        "image_size_mismatch",
-                        f"decoded {shard.source_width}x{shard.source_height}, the header said "
-                        f"{oriented[0]}x{oriented[1]}",
-                    )
+                shard = _prepare(ctx, w, transform)
             except ImageError as err:
                 rows.append(_refused(sha, err))
                 continue
@@ -201,6 +172,39 @@ def run_image_task(ctx: BuildContext, index: int) -> int:
     write_arrow(wd.image_index_part(index), pa.Table.from_pylist(rows, schema=INDEX_SCHEMA))
     mark_done(base)
     return len(rows)
+
+
+def _prepare(ctx: BuildContext, w: dict[str, Any], transform: ImageTransform) -> ShardImage:
+    """One wanted image read, checked against what the scan hashed and read of its
+    header, and prepared for the shards; an :class:`ImageError` when it cannot be."""
+    wd, limits, sha = ctx.workdir, ctx.recipe.limits, w["image_sha256"]
+    if w["image_path"] is not None:
+        path = ctx.sources_root / w["image_path"]
+    else:
+        path = embedded_path(wd.images, w["image_embedded"] or "")
+    oriented = (w["image_width"], w["image_height"])
+    stored = oriented_size(*oriented, w["image_orientation"])  # its own inverse
+    data = read_image(path, max_bytes=limits.max_image_bytes)
+    if hashlib.sha256(data).hexdigest() != sha:
+        raise ImageError("image_changed", "the file changed since the scan read it")
+    scanned = ImageInfo(
+        format=w["image_format"],
+        width=stored[0],
+        height=stored[1],
+        orientation=w["image_orientation"],
+        mode=w["image_mode"],
+        sha256=sha,
+    )
+    shard = prepare_shard_image(
+        data, scanned=scanned, transform=transform, max_pixels=limits.max_image_pixels
+    )
+    if (shard.source_width, shard.source_height) != oriented:
+        raise ImageError(
+            "image_size_mismatch",
+            f"decoded {shard.source_width}x{shard.source_height}, the header said "
+            f"{oriented[0]}x{oriented[1]}",
+        )
+    return shard
 
 
 def merge_index(ctx: BuildContext, n_tasks: int) -> None:

@@ -1,43 +1,9 @@
-"""Output to an object store: ``tio-data build --out s3://bucket/prefix``.
-
-A build cannot write shards into S3 as it goes (a task renames its outputs into place,
-and an object store has no rename), so it is built whole into a local **staging
-folder** with the local rules of :mod:`tio_data.pipeline.outdir` (lock, resume from
-``.work`` done markers), then **published**: every file of the finished build is
-uploaded as one object (one PUT, or a multipart upload for big files: S3 shows an
-object only once it is complete, never a part of it under its final name), and
-``manifest.json`` last, so a prefix without a manifest is not a finished build,
-exactly as locally. The staging folder needs the local disk of a local build: the
-finished output plus ``.work`` while it is built (1.24x the output on the ivg demo at
-scale 8); it is removed after the upload unless ``--keep-staging`` or ``--keep-work``.
-
-The destination's rules mirror the output folder's, decided by its own records:
-
-* ``.tio-data.publish.json`` (written before the first file) lists the files an
-  unfinished publish uploads, with their size and sha256, and the build's fingerprint;
-  ``manifest.json`` lists a finished build. Objects neither lists are foreign: a prefix
-  holding one is refused, and nothing is ever deleted that they do not list.
-* Resume: an object already there with the local file's size and sha256 (kept in the
-  object's metadata, ``x-amz-meta-sha256``) is not uploaded again; a rerun after a kill
-  uploads what is missing or different, then the manifest. Incomplete multipart uploads
-  a kill left under the prefix are aborted.
-* A prefix holding a finished build with another fingerprint is refused unless
-  ``--overwrite``, which deletes only what that build listed, manifest first (copied
-  aside to ``.manifest.json.deleting``, deleted last: an interrupted deletion never
-  leaves a prefix that looks finished, and the next run finishes it). The old build
-  stays intact until the new one is built and about to be published.
-* One writer per prefix. S3 has no flock: ``.tio-data.lock`` (host, boot id, pid, a
-  token) is created with a conditional PUT (``If-None-Match: *``) before the build
-  starts and refreshed every :data:`HEARTBEAT_S` seconds; a second build refuses it
-  unless it is stale (its writer on this machine is dead, or it was not refreshed for
-  :data:`STALE_AFTER_S`). Before the manifest goes up the writer checks the lock is still
-  its own. Two writers that bypass this (another tool, a clock far off) are not detected.
-
-Only ``s3://`` (and ``s3a://``) through s3fs are remote destinations; ``file://`` URLs
-are local folders and take the local path. Credentials and endpoint come from where
-boto finds them (``AWS_*`` variables, ``~/.aws``, ``AWS_ENDPOINT_URL_S3``) or from
-``--storage-options`` (JSON, passed to ``s3fs.S3FileSystem``). A local ``--out`` never
-imports fsspec or s3fs.
+"""Output to an object store: ``tio-data build --out s3://bucket/prefix``. An object store
+has no rename, so a build is built whole into a local staging folder under the local
+folder's rules, then published: every file uploaded as one object, ``manifest.json``
+last, so a prefix without a manifest is not a finished build, exactly as locally. The
+destination's own records decide what is ours, what resumes and who writes
+(:func:`build_to_url`). Only ``s3://`` goes through s3fs; a local ``--out`` never imports it.
 """
 
 from __future__ import annotations
@@ -61,11 +27,12 @@ from typing import Any, Literal
 from urllib.parse import unquote
 
 from tio_data.io.files import dumps, read_json, sha256_file
-from tio_data.pipeline import BuildError, BuildResult, prepare_context, run_build
+from tio_data.outputs.names import DELETING, LOCK, MANIFEST, PUBLISHING, SHARD_SUFFIXES, SIDE_FILES
+from tio_data.pipeline import BuildError, BuildOptions, BuildResult, prepare_context, run_build
 from tio_data.pipeline.context import same_configuration
+from tio_data.pipeline.outdir import Holding, overwrite_rule
 from tio_data.pipeline.workdir import WorkDir
 
-LOCK = ".tio-data.lock"
 # Every request ends in bounded time: a silent or failing server is one error, not a hang.
 # s3fs retries a call (5xx, timeouts) S3FS_RETRIES times (its default: 5), botocore each
 # attempt ``max_attempts`` times; worst case per call about 3 x 2 x read_timeout.
@@ -78,9 +45,6 @@ BOUNDED_CLIENT: dict[str, Any] = {
         "retries": {"max_attempts": 2, "mode": "standard"},
     },
 }
-PUBLISHING = ".tio-data.publish.json"  # an unfinished publish: its files and fingerprint
-MANIFEST = "manifest.json"
-DELETING = ".manifest.json.deleting"  # an --overwrite in progress: the old manifest
 STAGING_ENV = "TIO_DATA_STAGING"
 HEARTBEAT_S = 60.0  # how often a running build refreshes its lock object
 STALE_AFTER_S = 600.0  # a lock not refreshed for this long is stale, wherever its writer runs
@@ -399,8 +363,15 @@ def _pid_alive(pid: int) -> bool:
 
 
 class RemoteLock:
-    """``.tio-data.lock`` under the prefix for a whole build and publish (see the module
-    docstring: one writer per prefix, stale after a dead writer or no heartbeat)."""
+    """``.tio-data.lock`` under the prefix for a whole build and publish.
+
+    One writer per prefix. S3 has no flock: ``.tio-data.lock`` (host, boot id, pid, a
+    token) is created with a conditional PUT (``If-None-Match: *``) before the build
+    starts and refreshed every :data:`HEARTBEAT_S` seconds; a second build refuses it
+    unless it is stale (its writer on this machine is dead, or it was not refreshed for
+    :data:`STALE_AFTER_S`). Before the manifest goes up the writer checks the lock is still
+    its own. Two writers that bypass this (another tool, a clock far off) are not detected.
+    """
 
     def __init__(self, store: Store) -> None:
         self.store = store
@@ -524,13 +495,12 @@ def _safe_names(names: Any) -> set[str]:
 def _manifest_files(manifest: dict[str, Any]) -> set[str]:
     """Every file a finished build's manifest lists (its ``files``, its shards' three
     files, the fixed names), and the manifest."""
-    names = _safe_names(manifest.get("files")) | {MANIFEST, "rejects.jsonl"}
-    names.add("evaluation_images.json")
+    names = _safe_names(manifest.get("files")) | {MANIFEST, *SIDE_FILES}
     for entry in manifest.get("shards", []):
         name = entry.get("name") if isinstance(entry, dict) else None
         if isinstance(name, str) and name.endswith(".tar"):
             stem = name.removesuffix(".tar")
-            names |= _safe_names([stem + s for s in (".tar", ".parquet", ".stats.json")])
+            names |= _safe_names([stem + s for s in SHARD_SUFFIXES])
     return names
 
 
@@ -550,6 +520,25 @@ def _record(data: bytes | None) -> dict[str, Any] | None:
 
 @dataclass(frozen=True)
 class RemoteContents:
+    """What a destination prefix holds.
+
+    The destination's rules mirror the output folder's, decided by its own records:
+
+    * ``.tio-data.publish.json`` (written before the first file) lists the files an
+      unfinished publish uploads, with their size and sha256, and the build's fingerprint;
+      ``manifest.json`` lists a finished build. Objects neither lists are foreign: a prefix
+      holding one is refused, and nothing is ever deleted that they do not list.
+    * Resume: an object already there with the local file's size and sha256 (kept in the
+      object's metadata, ``x-amz-meta-sha256``) is not uploaded again; a rerun after a kill
+      uploads what is missing or different, then the manifest. Incomplete multipart uploads
+      a kill left under the prefix are aborted.
+    * A prefix holding a finished build with another fingerprint is refused unless
+      ``--overwrite``, which deletes only what that build listed, manifest first (copied
+      aside to ``.manifest.json.deleting``, deleted last: an interrupted deletion never
+      leaves a prefix that looks finished, and the next run finishes it). The old build
+      stays intact until the new one is built and about to be published.
+    """
+
     objects: dict[str, int]  # name → size
     manifest: dict[str, Any] | None  # a finished build of this tool
     deleting: dict[str, Any] | None  # the manifest of a build --overwrite was deleting
@@ -591,44 +580,22 @@ def _shown(names: tuple[str, ...]) -> str:
 def check_destination(
     contents: RemoteContents, fingerprint: dict[str, Any], url: str, *, overwrite: bool
 ) -> Literal["done", "empty_first", "publish"]:
-    """What to do with the prefix (the remote :func:`tio_data.pipeline.outdir.prepare_out`):
-    ``done`` (it holds this finished build), ``empty_first`` (delete the tio-data build it
-    holds, then publish), ``publish``; anything else is refused before anything is
-    built or deleted."""
-    foreign = _shown(contents.foreign)
-    if overwrite or contents.deleting is not None:
-        if contents.foreign:
-            why = (
-                f"it holds objects tio-data did not write: {foreign}"
-                if contents.ours
-                else f"it is not a tio-data output ({foreign})"
-            )
-            what = "--overwrite refuses to empty" if overwrite else "cannot finish emptying"
-            raise BuildError(f"{what} {url}: {why}")
-        return "empty_first"
-    if contents.manifest is not None:
-        if not same_configuration(contents.manifest.get("fingerprint"), fingerprint):
-            raise BuildError(
-                f"{url} holds a finished build of another recipe, exclusion list or version; "
-                "use another --out or --overwrite"
-            )
-        return "done"
-    publishing = contents.publishing
-    if publishing is not None and publishing.get("fingerprint") != fingerprint:
-        raise BuildError(
-            f"{url} holds an unfinished upload of another recipe, exclusion list or version; "
-            "use another --out or --overwrite"
-        )
-    if contents.foreign and not contents.ours:
-        raise BuildError(
-            f"{url} is not empty and is not a tio-data output ({foreign}); use another --out"
-        )
-    if contents.foreign:
-        raise BuildError(
-            f"{url} holds objects tio-data did not write: {foreign}; an output prefix must hold "
-            "only the build: move them away or use another --out"
-        )
-    return "publish"
+    """What to do with the prefix: ``done`` (it holds this finished build),
+    ``empty_first`` (delete the tio-data build it holds, then publish), ``publish``; by
+    the same rule as a folder (:func:`tio_data.pipeline.outdir.overwrite_rule`), and
+    anything else is refused before anything is built or deleted."""
+    manifest, publishing = contents.manifest, contents.publishing
+    held = Holding(
+        where=url,
+        noun="objects",
+        finished=(manifest.get("fingerprint") or {}) if manifest is not None else None,
+        unfinished=(publishing.get("fingerprint") or {}) if publishing is not None else None,
+        deleting=contents.deleting is not None,
+        ours=contents.ours,
+        foreign=_shown(contents.foreign) if contents.foreign else "",
+    )
+    verdict = overwrite_rule(held, fingerprint, overwrite=overwrite)
+    return {"reuse": "done", "empty_first": "empty_first", "continue": "publish"}[verdict]
 
 
 def empty_destination(store: Store, contents: RemoteContents) -> None:
@@ -730,40 +697,29 @@ def build_to_url(
     recipe_path: Path,
     sources: Path,
     url: str,
+    options: BuildOptions | None = None,
     *,
     staging: Path | None = None,
     keep_staging: bool = False,
     storage_options: dict[str, Any] | None = None,
-    workers: int = 1,
-    executor: Literal["local", "ray"] = "local",
-    ray_address: str | None = None,
-    seed: int | None = None,
-    exclude_images: Path | None = None,
-    keep_work: bool = False,
-    overwrite: bool = False,
-    progress: bool = True,
-    tokenizer: Path | None = None,
-    unknown_evaluation_images: Literal["error", "warn"] | None = None,
+    **fields: Any,
 ) -> PublishResult:
-    """Build a recipe into the object store prefix ``url`` (see the module docstring).
+    """Build a recipe into the object store prefix ``url``.
 
     Order: check the recipe and sources; take the destination's lock; refuse a prefix
     that holds something else (before hours of building); build into the staging folder
     (resuming there after a kill); publish; release the lock; remove the staging folder
-    unless ``keep_staging`` or ``keep_work`` (which keeps ``.work`` there)."""
+    unless ``keep_staging`` or ``keep_work`` (which keeps ``.work`` there). ``fields``
+    replace the options' fields by name, as in :func:`run_build`. The destination's rules:
+    :class:`RemoteContents` and :class:`RemoteLock`.
+    """
+    opts = BuildOptions.of(options, **fields)
+    overwrite, keep_work = opts.overwrite, opts.keep_work
     dest = parse_destination(url)
     own_root = default_staging(dest) if staging is None else None
     build_dir = own_root / "build" if own_root is not None else staging
     assert build_dir is not None
-    fingerprint = prepare_context(
-        recipe_path,
-        sources,
-        build_dir,
-        seed=seed,
-        exclude_images=exclude_images,
-        tokenizer=tokenizer,
-        unknown_evaluation_images=unknown_evaluation_images,
-    ).fingerprint()
+    fingerprint = prepare_context(recipe_path, sources, build_dir, opts).fingerprint()
     store = Store(dest, storage_options or {})
     with RemoteLock(store) as lock:
         contents = survey(store)
@@ -785,19 +741,7 @@ def build_to_url(
             own_root.mkdir(parents=True, exist_ok=True)
             (own_root / "destination.json").write_text(dumps({"url": dest.url}) + "\n")
         result: BuildResult = run_build(
-            recipe_path,
-            sources,
-            build_dir,
-            workers=workers,
-            executor=executor,
-            ray_address=ray_address,
-            seed=seed,
-            exclude_images=exclude_images,
-            keep_work=keep_work,
-            overwrite=overwrite or other,
-            progress=progress,
-            tokenizer=tokenizer,
-            unknown_evaluation_images=unknown_evaluation_images,
+            recipe_path, sources, build_dir, opts, overwrite=overwrite or other
         )
         done = publish(store, build_dir, fingerprint, lock, overwrite=overwrite)
     kept = _remove_staging(own_root, build_dir, keep=keep_staging or keep_work)

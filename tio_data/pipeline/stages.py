@@ -1,15 +1,7 @@
-"""The contracts between the stages, in one place: what each task writes and the next
-stage reads, as pydantic models (the JSON files) and Arrow schemas (the tables), next to
-each other.
-
-* scan, per input file: ``{i}.index.arrow`` (:data:`SCAN_INDEX_SCHEMA`) and
-  ``{i}.arrow`` (:data:`SCAN_RECORDS_SCHEMA`), one row per record in both, and
-  ``{i}.stats.json`` (:class:`ScanStats`);
-* plan: ``{split}.parquet`` (:data:`PLAN_SCHEMA`, one row per sample) and ``plan.json``
-  (:class:`PlanSummary`);
-* write, per shard: ``{shard}.parquet`` beside the tar (:data:`SHARD_META_SCHEMA`, one
-  row per sample, mirroring :class:`tio_data.core.schema.Sample`) and ``{shard}.stats.json``
-  (:class:`ShardStats`).
+"""The contracts between the stages, in one place: what each task writes and the next stage
+reads, as pydantic models (the JSON files) and Arrow schemas (the tables), side by side:
+scan (``{i}.index.arrow``, ``{i}.arrow``, ``{i}.stats.json``), plan (``{split}.parquet``,
+``plan.json``) and write (the files of :mod:`tio_data.outputs.shard_files`).
 """
 
 from __future__ import annotations
@@ -19,10 +11,11 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import pyarrow as pa
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
+from tio_data.core.models import StrictModel
 from tio_data.io.files import read_json, tmp_path, write_json
-from tio_data.outputs.manifest import ExclusionCounts, MixingEntry
+from tio_data.outputs.manifest import ExclusionCounts, InputFacts, MixingEntry
 
 # The scan writes two tables per task, row for row: the index (what the image stage and
 # the plan read for every record: small) and the records (read only for the rows a write
@@ -70,40 +63,7 @@ PLAN_SCHEMA = pa.schema(
     ]
 )
 
-SHARD_META_SCHEMA = pa.schema(
-    [
-        ("key", pa.string()),
-        ("split", pa.string()),
-        ("source", pa.string()),
-        ("task", pa.string()),
-        ("style", pa.string()),
-        ("turn", pa.int32()),
-        ("repeat", pa.int32()),
-        ("epoch", pa.int32()),
-        ("weight", pa.float64()),
-        ("record_id", pa.string()),
-        ("image_id", pa.string()),
-        ("image_sha256", pa.string()),
-        ("image_source_sha256", pa.string()),
-        ("width", pa.int32()),
-        ("height", pa.int32()),
-        ("src_text", pa.string()),
-        ("tgt_text", pa.string()),
-        ("target_tokens", pa.string()),
-        # TiO's tokens of the stored texts (null: not counted) and what truncation removed
-        ("src_tokens", pa.int32()),
-        ("tgt_tokens", pa.int32()),
-        ("src_cut", pa.int32()),
-        ("tgt_cut", pa.int32()),
-    ]
-)
-
-
-class _Stage(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-
-M = TypeVar("M", bound=_Stage)
+M = TypeVar("M", bound=StrictModel)
 
 
 def read_arrow(path: Path) -> pa.Table:
@@ -124,11 +84,11 @@ def read_stage(path: Path, model: type[M]) -> M:
     return model.model_validate(read_json(path))
 
 
-def write_stage(path: Path, value: _Stage) -> None:
+def write_stage(path: Path, value: StrictModel) -> None:
     write_json(path, value.model_dump(mode="json"))
 
 
-class SideFileStats(_Stage):
+class SideFileStats(StrictModel):
     """A file besides its input file that a scan task read (:meth:`Adapter.side_files`)."""
 
     file: str = Field(description="relative to the sources root (absolute when outside it)")
@@ -138,16 +98,10 @@ class SideFileStats(_Stage):
     )
 
 
-class ScanStats(_Stage):
-    """What one scan task read from one input file."""
+class ScanStats(InputFacts):
+    """What one scan task read from one input file (a records file: its split is known)."""
 
-    source: str
-    file: str = Field(description="relative to the sources root")
-    layout: str
     split: str
-    bytes: int
-    sha256: str | None = Field(description="null when the path is not a regular file")
-    read: int = Field(description="records read: records + rejects")
     records: int
     rejected: dict[str, int]
     counters: dict[str, int]
@@ -166,7 +120,7 @@ class ScanStats(_Stage):
     )
 
 
-class ShardPlan(_Stage):
+class ShardPlan(StrictModel):
     split: str
     index: int
     start: int = Field(description="first row of the split's plan table")
@@ -174,7 +128,7 @@ class ShardPlan(_Stage):
     epoch: int = Field(description="the epoch whose draws this shard holds")
 
 
-class SplitPlan(_Stage):
+class SplitPlan(StrictModel):
     planned: int = Field(description="samples (rows of the plan table)")
     shards: list[ShardPlan]
     draw: str
@@ -182,7 +136,7 @@ class SplitPlan(_Stage):
     epochs: int
 
 
-class SourceAccounting(_Stage):
+class SourceAccounting(StrictModel):
     records: int
     duplicates: int
     excluded: int
@@ -193,7 +147,7 @@ class SourceAccounting(_Stage):
     not_drawn: int
 
 
-class PlanSummary(_Stage):
+class PlanSummary(StrictModel):
     splits: dict[str, SplitPlan]
     mixing: list[MixingEntry]
     accounting: dict[str, SourceAccounting]
@@ -204,38 +158,13 @@ class PlanSummary(_Stage):
         return [sh for split in sorted(self.splits) for sh in self.splits[split].shards]
 
 
-class FailedSample(_Stage):
-    uid: str
-    source: str
-    reason: str
-
-
-class ShardStats(_Stage):
-    shard: str
-    split: str
-    index: int
-    planned: int
-    samples: int
-    items: int = Field(description="tar items: samples, or image groups (storage: grouped)")
-    bytes: int
-    sha256: str
-    counts: dict[str, int] = Field(description="samples per 'source/task/style'")
-    failed_samples: list[FailedSample]
-    tokens: dict[str, Any] | None = Field(
-        default=None, description="TokenStats.to_json() of the shard; null: not counted"
-    )
-
-
 __all__: list[Any] = [
     "PLAN_SCHEMA",
     "SCAN_INDEX_SCHEMA",
     "SCAN_RECORDS_SCHEMA",
-    "SHARD_META_SCHEMA",
-    "FailedSample",
     "PlanSummary",
     "ScanStats",
     "ShardPlan",
-    "ShardStats",
     "SourceAccounting",
     "SplitPlan",
     "read_arrow",

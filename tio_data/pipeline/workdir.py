@@ -1,29 +1,6 @@
-"""The build's on-disk layout and the small file helpers every stage shares.
-
-::
-
-    OUT/
-      manifest.json               written last: its presence means the build finished
-      rejects.jsonl
-      evaluation_images.json      the evaluation image ids and sha256s kept out of train
-      .tio-data.lock              held (flock) while a build runs in this folder
-      {split}-{index:06d}.tar     WebDataset shards
-      {split}-{index:06d}.parquet one metadata row per sample (img2dataset style)
-      {split}-{index:06d}.stats.json
-      .work.trash-{pid}/          .work renamed after success, then removed (a rerun finishes it)
-      .manifest.json.deleting     an --overwrite in progress: the old manifest, deleted last
-      .work/                      resumable state; removed after success unless --keep-work
-        config.json               what this work dir is for (recipe hash, tool version)
-        scan/{source}/{i:04d}.index.arrow + .arrow + .rejects.jsonl + .stats.json + .done
-        images/                   embedded source images, content-addressed
-        prepared/wanted.arrow     the image stage's work: one row per distinct image
-        prepared/{i:05d}.pack + .arrow + .done   the JPEGs of a slice, and their index
-        prepared/index.arrow      every slice's index, merged (sha256 order)
-        plan/{split}.parquet, plan.json
-        write/{split}-{index:06d}.rejects.jsonl + .done
-
-Every task writes its outputs under temporary names and renames them into place, then
-writes its ``.done`` marker last, so a killed build never leaves a file that looks
+"""The build's on-disk layout (:class:`WorkDir`) and the small file helpers every stage
+shares. Every task writes its outputs under temporary names and renames them into place,
+then writes its ``.done`` marker last, so a killed build never leaves a file that looks
 complete, and a rerun skips exactly the tasks that finished.
 """
 
@@ -34,10 +11,43 @@ from pathlib import Path
 from typing import Any
 
 from tio_data.io.files import write_json
+from tio_data.outputs.names import (
+    EVALUATION_IMAGES,
+    LOCK,
+    MANIFEST,
+    REJECTS,
+    STATS_SUFFIX,
+    shard_stem,
+)
 
 
 @dataclass(frozen=True)
 class WorkDir:
+    """The paths of a build folder and of its resumable state, named here once:
+
+    ::
+
+        OUT/
+          manifest.json               written last: its presence means the build finished
+          rejects.jsonl
+          evaluation_images.json      the evaluation image ids and sha256s kept out of train
+          .tio-data.lock              held (flock) while a build runs in this folder
+          {split}-{index:06d}.tar     WebDataset shards
+          {split}-{index:06d}.parquet one metadata row per sample (img2dataset style)
+          {split}-{index:06d}.stats.json
+          .work.trash-{pid}/          .work renamed after success, then removed (rerun: finished)
+          .manifest.json.deleting     an --overwrite in progress: the old manifest, deleted last
+          .work/                      resumable state; removed after success unless --keep-work
+            config.json               what this work dir is for (recipe hash, tool version)
+            scan/{source}/{i:04d}.index.arrow + .arrow + .rejects.jsonl + .stats.json + .done
+            images/                   embedded source images, content-addressed
+            prepared/wanted.arrow     the image stage's work: one row per distinct image
+            prepared/{i:05d}.pack + .arrow + .done   the JPEGs of a slice, and their index
+            prepared/index.arrow      every slice's index, merged (sha256 order)
+            plan/{split}.parquet, plan.json
+            write/{split}-{index:06d}.rejects.jsonl + .done
+    """
+
     out: Path
 
     @property
@@ -98,10 +108,10 @@ class WorkDir:
     def plan_evaluation_images(self) -> Path:
         """The evaluation image set the plan kept out of training, read by finalize's
         leakage check (and copied to OUT as :attr:`evaluation_images`)."""
-        return self.plan_dir / "evaluation_images.json"
+        return self.plan_dir / EVALUATION_IMAGES
 
     def shard_name(self, split: str, index: int) -> str:
-        return f"{split}-{index:06d}"
+        return shard_stem(split, index)
 
     def shard_tar(self, split: str, index: int) -> Path:
         return self.out / f"{self.shard_name(split, index)}.tar"
@@ -110,26 +120,26 @@ class WorkDir:
         return self.out / f"{self.shard_name(split, index)}.parquet"
 
     def shard_stats(self, split: str, index: int) -> Path:
-        return self.out / f"{self.shard_name(split, index)}.stats.json"
+        return self.out / f"{self.shard_name(split, index)}{STATS_SUFFIX}"
 
     def write_base(self, split: str, index: int) -> Path:
         return self.work / "write" / self.shard_name(split, index)
 
     @property
     def manifest(self) -> Path:
-        return self.out / "manifest.json"
+        return self.out / MANIFEST
 
     @property
     def rejects(self) -> Path:
-        return self.out / "rejects.jsonl"
+        return self.out / REJECTS
 
     @property
     def evaluation_images(self) -> Path:
-        return self.out / "evaluation_images.json"
+        return self.out / EVALUATION_IMAGES
 
     @property
     def lock(self) -> Path:
-        return self.out / ".tio-data.lock"
+        return self.out / LOCK
 
 
 def done_marker(base: Path) -> Path:

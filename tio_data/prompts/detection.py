@@ -1,55 +1,6 @@
-"""The OpenImages tasks (spec §4): TiO's detection styles, and the existence question.
-
-Both render a :class:`~tio_data.core.schema.Detection` (every box of an image with its category)
-through :class:`DetectionView`: the record's distinct categories, sorted, and per category
-its boxes as location tokens, sorted by TiO's key ``x1 * 100 + y1`` on normalized
-coordinates (TiO's last OpenImages code sorts the normalized boxes of its records; ties keep
-the record's order).
-
-Absent categories come from the source's vocabulary (the boxable display names,
-``RenderOptions.vocabularies[source]``), which only ``render`` receives: a draw cannot name
-one by its index. A draw therefore carries a 32-bit *ticket* ``t``, and the absent category
-is ``absent[t * len(absent) >> 32]`` of the vocabulary minus the record's categories, in
-vocabulary order: uniform up to ``len(absent) / 2**32`` (about 1e-7), fixed by the draw, and
-the same on every run. (If ``draw``/``expand`` received the vocabulary, the choice could hold
-the index itself.)
-
-Choices (``Draw.choice``), per style of ``openimages_detection``:
-
-=====  ===========  ===================================  =================================
-style  name         choice                               TiO
-=====  ===========  ===================================  =================================
-0      any_k        ``(c, k, i_1, ..., i_k)``            k uniform in 1..num, boxes drawn
-                                                         with replacement, in draw order
-1      any_more     ``(c, m)``                           m uniform in num+1..num+4
-2      where        ``(c,)``
-3      how_many     ``(c,)``
-4      absent       ``(ticket,)``
-=====  ===========  ===================================  =================================
-
-``c`` is the index of the category in the record's sorted distinct categories (TiO draws it
-uniformly among them), ``i_j`` index the category's sorted boxes.
-
-``expand`` (every valid draw, at most :data:`MAX_EXPANDED_INTS` integers of choices): per
-category, style 0 for every k in 1..num with the first k sorted boxes (drawing the same box
-twice is a training-time accident, not a distinct answer), style 1 for every m in
-num+1..num+4, styles 2 and 3 once; style 4 once, with a ticket derived from the record's
-uid. ``openimages_existence`` expands to one positive per category and as many negatives,
-whose tickets are spread evenly so that they name distinct absent categories while the
-vocabulary has enough of them.
-
-Cost: ``draw``, ``render``, the renderability check and a draw's probability are linear in
-the record's boxes (computed from the per-category counts, never from the expansion), so
-``draw: random`` renders an image of any number of boxes the adapter admits (its rows are
-bounded by ``limits.max_record_bytes``); only ``draw: expand`` enumerates, and refuses a
-record whose enumeration would exceed :data:`MAX_EXPANDED_INTS`.
-
-The existence question (spec §4, "Existence question"): its wording is the recipe's
-(``RenderOptions.extra["existence"]``, fields ``question``, ``yes``, ``no``, each may use
-``{category}``; the recipe's ``existence`` section, checked when the recipe loads);
-:data:`EXISTENCE_DEFAULTS` (the recipe's defaults too: the paper's
-``Is there a [OBJ]?``, lower-cased like every TiO text). The question is the instruction and
-the context is empty, as in TiO's detection tasks.
+"""The OpenImages tasks (spec §4): TiO's five detection styles, and the existence question.
+Both render a :class:`~tio_data.core.schema.Detection` (every box of an image with its
+category) through :class:`DetectionView`, in TiO's order, so that the prompts are TiO's.
 """
 
 from __future__ import annotations
@@ -63,6 +14,7 @@ from typing import Any
 
 from tio_data.core.boxes import box_to_tokens, pixel_to_normalized, region_text
 from tio_data.core.schema import Detection
+from tio_data.prompts.articles import indefinite_article
 from tio_data.prompts.base import (
     Draw,
     Rendering,
@@ -75,15 +27,19 @@ from tio_data.prompts.core import RenderError, make_text_pair
 
 TICKETS = 1 << 32  # a draw's absent-category ticket is in 0 .. TICKETS - 1
 EXISTENCE_DEFAULTS: Mapping[str, str] = {
-    "question": "is there a {category}?",
+    "question": "is there {article} {category}?",
     "yes": "yes.",
     "no": "no.",
 }
+TEMPLATE_FIELDS = frozenset({"category", "article"})  # "article": "a" or "an" (articles.py)
 
 
 @dataclass(frozen=True)
 class DetectionView:
-    """What the OpenImages tasks render from (see the module docstring)."""
+    """What the OpenImages tasks render from: the record's distinct categories, sorted, and
+    per category its boxes as location tokens, sorted by TiO's key ``x1 * 100 + y1`` on
+    normalized coordinates (TiO's last OpenImages code sorts the normalized boxes of its
+    records; ties keep the record's order)."""
 
     categories: tuple[str, ...]  # distinct display names, sorted
     regions: tuple[tuple[str, ...], ...]  # per category: its boxes' tokens, in TiO's order
@@ -157,14 +113,24 @@ def spoken(category: str) -> str:
 def absent_category(
     record: Detection, view: DetectionView, ticket: int, options: RenderOptions
 ) -> str:
-    """The vocabulary category a ticket names among those absent from the record."""
+    """The vocabulary category a ticket names among those absent from the record.
+
+    Absent categories come from the source's vocabulary (the boxable display names,
+    ``RenderOptions.vocabularies[source]``), which only ``render`` receives: a draw cannot name
+    one by its index. A draw therefore carries a 32-bit *ticket* ``t``, and the absent category
+    is ``absent[t * len(absent) >> 32]`` of the vocabulary minus the record's categories, in
+    vocabulary order: uniform up to ``len(absent) / 2**32`` (about 1e-7), fixed by the draw, and
+    the same on every run. (If ``draw``/``expand`` received the vocabulary, the choice could hold
+    the index itself.)
+    """
     vocabulary = options.vocabularies.get(record.source)
     if vocabulary is None:
         raise RenderError(
             "vocabulary_missing",
             f"no category vocabulary for source {record.source!r} (its adapter has none)",
         )
-    present = set(view.categories)
+    aliases = options.category_aliases.get(record.source, {})
+    present = set(view.categories) | {aliases[c] for c in view.categories if c in aliases}
     absent = [name for name in vocabulary if name not in present]
     if not absent:
         raise RenderError("no_absent_category", "every vocabulary category is in the image")
@@ -197,11 +163,41 @@ def _listed(head: str, regions: Sequence[str]) -> str:
 
 @register_task
 class OpenImagesDetection(TaskRenderer):
-    """TiO's ``openimages_detection``: five styles over one category of the image."""
+    """TiO's ``openimages_detection``: five styles over one category of the image.
+
+    Choices (``Draw.choice``), per style of ``openimages_detection``:
+
+    =====  ===========  ===================================  =================================
+    style  name         choice                               TiO
+    =====  ===========  ===================================  =================================
+    0      any_k        ``(c, k, i_1, ..., i_k)``            k uniform in 1..num, boxes drawn
+                                                             with replacement, in draw order
+    1      any_more     ``(c, m)``                           m uniform in num+1..num+4
+    2      where        ``(c,)``
+    3      how_many     ``(c,)``
+    4      absent       ``(ticket,)``
+    =====  ===========  ===================================  =================================
+
+    ``c`` is the index of the category in the record's sorted distinct categories (TiO draws it
+    uniformly among them), ``i_j`` index the category's sorted boxes.
+
+    ``expand`` (every valid draw, at most :data:`MAX_EXPANDED_INTS` integers of choices): per
+    category, style 0 for every k in 1..num with the first k sorted boxes (drawing the same box
+    twice is a training-time accident, not a distinct answer), style 1 for every m in
+    num+1..num+4, styles 2 and 3 once; style 4 once, with a ticket derived from the record's
+    uid. ``openimages_existence`` expands to one positive per category and as many negatives,
+    whose tickets are spread evenly so that they name distinct absent categories while the
+    vocabulary has enough of them.
+
+    Cost: ``draw``, ``render``, the renderability check and a draw's probability are linear in
+    the record's boxes (computed from the per-category counts, never from the expansion), so
+    ``draw: random`` renders an image of any number of boxes the adapter admits (its rows are
+    bounded by ``limits.max_record_bytes``); only ``draw: expand`` enumerates, and refuses a
+    record whose enumeration would exceed :data:`MAX_EXPANDED_INTS`.
+    """
 
     name = "openimages_detection"
     kind = "detection"
-    adapters = ("openimages",)
     styles = (
         Style(0, "any_k", 2),
         Style(1, "any_more", 2),
@@ -308,7 +304,7 @@ class OpenImagesDetection(TaskRenderer):
 
 def existence_templates(options: RenderOptions) -> dict[str, str]:
     """The recipe's existence wording (``extra["existence"]``) over the defaults; every
-    field a string whose only format field is ``{category}``."""
+    field a string whose only format fields are ``{category}`` and ``{article}``."""
     given: Any = options.extra.get("existence") or {}
     if not isinstance(given, Mapping):
         raise RenderError("template_invalid", "extra.existence must be a mapping")
@@ -325,21 +321,34 @@ def existence_templates(options: RenderOptions) -> dict[str, str]:
             fields = {f for _, f, _, _ in string.Formatter().parse(text) if f is not None}
         except ValueError as exc:
             raise RenderError("template_invalid", f"extra.existence.{key}: {exc}") from None
-        if not fields <= {"category"}:
+        if not fields <= TEMPLATE_FIELDS:
             raise RenderError(
                 "template_invalid",
-                f"extra.existence.{key} may only use {{category}}, found {sorted(fields)}",
+                f"extra.existence.{key} may only use {{category}} and {{article}}, found "
+                f"{sorted(fields)}",
             )
     return templates
 
 
 @register_task
 class OpenImagesExistence(TaskRenderer):
-    """Is there a {category}? A category of the image (yes) or an absent boxable one (no)."""
+    """Is there a {category}? A category of the image (yes) or an absent boxable one (no).
+
+    The existence question (spec §4, "Existence question"): its wording is the recipe's
+    (``RenderOptions.extra["existence"]``, fields ``question``, ``yes``, ``no``, each may use
+    ``{category}`` and ``{article}``, "a" or "an" for the category's name
+    (:func:`~tio_data.prompts.articles.indefinite_article`); the recipe's ``existence``
+    section, checked when the recipe loads); :data:`EXISTENCE_DEFAULTS` (the paper's ``Is
+    there a [OBJ]?`` with the article the name takes, lower-cased like every TiO text: "is
+    there an apple?"). TiO's code has no existence question (none of its repository's
+    commits has one), so the wording is English, not a string of TiO's. The question is the
+    instruction and the context is empty, as in TiO's detection tasks. Absent categories
+    come from the source's vocabulary (for OpenImages, TiO's 601 boxable names by default)
+    minus the image's categories.
+    """
 
     name = "openimages_existence"
     kind = "detection"
-    adapters = ("openimages",)
     styles = (Style(0, "present", 1), Style(1, "absent", 1))
 
     def draw(self, record: Detection, rng: random.Random, style: int | None = None) -> Draw:
@@ -370,5 +379,6 @@ class OpenImagesExistence(TaskRenderer):
             category = absent_category(record, view, draw.choice[0], options)
             answer = templates["no"]
         name = spoken(category)
-        question = templates["question"].format(category=name)
-        return _one_turn(self, draw, question, answer.format(category=name))
+        fields = {"category": name, "article": indefinite_article(name)}
+        question = templates["question"].format(**fields)
+        return _one_turn(self, draw, question, answer.format(**fields))

@@ -1,11 +1,7 @@
 """The interactive-grounding tasks (spec §4): GuessWhat?! and InViG question, answer and
-grounding, with their stop-question styles.
-
-They render a :class:`~tio_data.core.schema.GroundingGame` through its flat dialog
-(:class:`DialogText`: the utterances as TiO's preparation gives them, and the target's
-location tokens). The dialog-level functions (:meth:`DialogTask.turns`,
-:meth:`DialogTask.render_dialog`, :func:`draw_style_and_turn`, :func:`expand`) are what
-the golden and property tests check against TiO's code.
+grounding, with their stop-question styles, rendered from a game's flat dialog
+(:class:`DialogText`). The dialog-level functions are what the golden and property tests
+check against TiO's code.
 """
 
 from __future__ import annotations
@@ -189,7 +185,6 @@ class _GroundingTask(DialogTask):
 @register_task
 class GuessWhatQuestion(_QuestionTask):
     name = "guesswhat_question"
-    adapters = ("guesswhat",)
     instruction = "ask a close-ended question to guess what i want."
     human_first = False
     styles = (Style(0, "default", 9), Style(1, "stop", 1, stop=True))
@@ -198,7 +193,6 @@ class GuessWhatQuestion(_QuestionTask):
 @register_task
 class GuessWhatAnswer(DialogTask):
     name = "guesswhat_answer"
-    adapters = ("guesswhat",)
     instruction: ClassVar[str] = "answer the question based on the region with yes or no."
     styles = (Style(0, "default", 1),)
 
@@ -217,14 +211,12 @@ class GuessWhatAnswer(DialogTask):
 @register_task
 class GuessWhatGrounding(_GroundingTask):
     name = "guesswhat_grounding"
-    adapters = ("guesswhat",)
     human_first = False
 
 
 @register_task
 class InvigQuestion(_QuestionTask):
     name = "invig_question"
-    adapters = ("invig",)
     instruction = "ask a question to guess what i want."
     human_first = True
     styles = (Style(0, "default", 9), Style(1, "stop", 1, stop=True))
@@ -236,7 +228,6 @@ class InvigQuestion(_QuestionTask):
 @register_task
 class InvigAnswer(DialogTask):
     name = "invig_answer"
-    adapters = ("invig",)
     styles = (Style(0, "answer", 9), Style(1, "query", 1))
     _answer = "answer the question based on the region."
     _query = "state your query about the region."
@@ -264,7 +255,6 @@ class InvigAnswer(DialogTask):
 @register_task
 class InvigGrounding(_GroundingTask):
     name = "invig_grounding"
-    adapters = ("invig",)
     human_first = True
 
     def _utterances(self, dialog: DialogText) -> tuple[str, ...]:

@@ -1,47 +1,8 @@
 """``tio-data export``: a finished build with its boxes written in another model's box
 language (``tio_data.core.boxes.BOX_FORMATS``: qwen-vl, qwen2.5-vl, florence2, kosmos2,
-paligemma, shikra, ferret, or tio itself), as a new build folder.
-
-What changes, in every sample of every shard (per_sample and grouped storage alike):
-
-* each location-token span of ``src_text`` and ``tgt_text`` (four TiO tokens
-  ``<bin_a> <bin_b> <bin_c> <bin_d>``: a ``#region:`` line, a ``region:`` answer, each
-  ``- region:`` line of a detection answer) is replaced by the same box in the chosen
-  language; the text around the spans is kept byte for byte (``region: `` and ``- `` stay);
-* ``target.tokens`` becomes the target box in that language (``target.box``, pixel xyxy
-  of the stored image, is unchanged), so the JSON says in one field what its text says;
-* a ``box_format`` field names the language (so a sample read on its own says how to
-  read its boxes).
-
-Everything else is copied: the same keys and order, the same image bytes (never decoded),
-the parquet beside each shard with its ``src_text``/``tgt_text``/``target_tokens``
-columns rewritten and a ``box_format`` column added, ``stats.json`` with the new shard
-size and hash, ``rejects.jsonl`` and ``evaluation_images.json`` byte for byte, and a
-manifest of its own (:class:`ExportManifest`) naming the source build by the sha256 of
-its manifest, the format with its rule and source, and how each box was obtained. Like a
-build, an export has a dataset card (``README.md``, its features those of
-:class:`~tio_data.core.schema.ExportedSample`, so ``datasets.load_dataset(DEST)`` reads it with
-nothing inferred), ``{split}.shards.txt`` and ``{split}.wids.json``
-(:mod:`tio_data.outputs.dataset_card`); ``tio-data validate`` checks it
-(:mod:`tio_data.tools.validate`).
-
-Precision (pixel xyxy of the stored image). A span whose tokens are the sample's target
-(``target.tokens``: the region of a grounding answer, the ``#region:`` of an answer or
-caption task) is re-encoded from the exact ``target.box``: the exported box is as good as
-the language allows (:meth:`tio_data.core.boxes.BoxFormat.error_bound`). Any other span (the
-boxes of a detection answer: the sample keeps no pixel box for them) can only be decoded
-from TiO's tokens, at the bin's centre (``bin / 999`` of the side): within half a TiO bin
-(0.5/999 of the side, 0.05 %) of the annotated box, a whole bin (0.1 %) where TiO's clip
-to [0.001, 0.999] acted (a box touching the border); the language's own quantization then
-adds to that. The manifest counts both kinds (``boxes.from_target_box``,
-``boxes.from_tokens``).
-
-The output folder follows the build's rules (:mod:`tio_data.pipeline.outdir`): it is
-locked while written; a folder holding anything tio-data did not write is refused;
-another build or export is replaced only with ``overwrite``; the same export of the same
-build is left as it is. Everything is written under ``DEST/.work/export`` first and moved
-into place at the end, manifest last; a killed export is redone by the next run. The
-output is a pure function of the source build and the format: byte-identical on rerun.
+paligemma, shikra, ferret, or tio itself), as a new build folder: every location-token
+span rewritten, everything else copied byte for byte, under the build's folder rules
+and with a manifest of its own (:func:`export_build`).
 """
 
 from __future__ import annotations
@@ -59,7 +20,6 @@ from typing import Any, BinaryIO
 
 import pyarrow as pa
 import pyarrow.parquet as pq
-from tqdm import tqdm
 
 from tio_data import __version__
 from tio_data.core.boxes import (
@@ -71,6 +31,7 @@ from tio_data.core.boxes import (
 )
 from tio_data.errors import TioDataError
 from tio_data.io.files import dumps, read_json, sha256_file, tmp_path, write_json
+from tio_data.io.progress import ProgressBar, progress_bar
 from tio_data.io.readers import parquet_file
 from tio_data.io.shard_writer import ShardWriter
 from tio_data.outputs.build_folder import (
@@ -92,6 +53,12 @@ from tio_data.outputs.export_manifest import (
     ExportSplit,
 )
 from tio_data.outputs.manifest import ShardInfo, ToolInfo
+from tio_data.outputs.names import (
+    MANIFEST,
+    SHARD_SUFFIXES,
+    SIDE_FILES,
+)
+from tio_data.outputs.shard_files import SHARD_META_SCHEMA, ShardStats
 from tio_data.pipeline.outdir import (
     OutputLock,
     create_out,
@@ -100,11 +67,9 @@ from tio_data.pipeline.outdir import (
     remove_work,
     survey,
 )
-from tio_data.pipeline.stages import SHARD_META_SCHEMA, ShardStats
 from tio_data.pipeline.workdir import WorkDir
 
 EXPORT_VERSION = "1.1.0"  # of this folder layout and ExportManifest (1.1: dataset card)
-SIDE_FILES = ("rejects.jsonl", "evaluation_images.json")  # copied byte for byte
 
 _SPAN_RE = re.compile(r"<bin_(\d+)> <bin_(\d+)> <bin_(\d+)> <bin_(\d+)>")
 _TOKEN_RE = re.compile(r"<bin_\d+>")
@@ -125,7 +90,7 @@ def format_info(fmt: BoxFormat) -> BoxFormatInfo:
 
 
 @dataclass
-class _Tally:
+class _BoxTally:
     boxes: int = 0
     from_target_box: int = 0
     samples_with_boxes: int = 0
@@ -175,9 +140,21 @@ def rewrite_text(
 
 
 def rewrite_sample(
-    sample: dict[str, Any], fmt: BoxFormat, tally: _Tally, *, where: str
+    sample: dict[str, Any], fmt: BoxFormat, tally: _BoxTally, *, where: str
 ) -> dict[str, Any]:
-    """A sample's JSON with its boxes in ``fmt``'s language (module docstring)."""
+    """A sample's JSON with its boxes in ``fmt``'s language.
+
+    Precision (pixel xyxy of the stored image). A span whose tokens are the sample's target
+    (``target.tokens``: the region of a grounding answer, the ``#region:`` of an answer or
+    caption task) is re-encoded from the exact ``target.box``: the exported box is as good as
+    the language allows (:meth:`tio_data.core.boxes.BoxFormat.error_bound`). Any other span (the
+    boxes of a detection answer: the sample keeps no pixel box for them) can only be decoded
+    from TiO's tokens, at the bin's centre (``bin / 999`` of the side): within half a TiO bin
+    (0.5/999 of the side, 0.05 %) of the annotated box, a whole bin (0.1 %) where TiO's clip
+    to [0.001, 0.999] acted (a box touching the border); the language's own quantization then
+    adds to that. The manifest counts both kinds (``boxes.from_target_box``,
+    ``boxes.from_tokens``).
+    """
     image = sample["image"]
     width, height = image["width"], image["height"]
     target = sample.get("target")
@@ -266,8 +243,8 @@ def _export_shard(
     fmt: BoxFormat,
     *,
     grouped: bool,
-    tally: _Tally,
-    bar: tqdm,
+    tally: _BoxTally,
+    bar: ProgressBar,
 ) -> _ShardResult:
     """Read one source shard (checking it is the bytes its manifest says) and write its
     rewritten copy, same keys, same image bytes, under ``stage``."""
@@ -381,7 +358,7 @@ def _write_meta(
 def read_source(out: Path) -> tuple[dict[str, Any], str]:
     """A finished tio-data build's manifest and its sha256; an :class:`ExportError` for
     anything else (no folder, no manifest, an export)."""
-    path = out / "manifest.json"
+    path = out / MANIFEST
     try:
         manifest = load_build_manifest(out)  # its schema, plain shard names
     except BuildFolderError as exc:
@@ -393,7 +370,7 @@ def read_source(out: Path) -> tuple[dict[str, Any], str]:
         raise ExportError(
             f"{out} is an export (box format {name}); export from the build it was made from"
         )
-    with open_build_file(out, "manifest.json") as fh:
+    with open_build_file(out, MANIFEST) as fh:
         return manifest, hashlib.file_digest(fh, "sha256").hexdigest()
 
 
@@ -411,7 +388,15 @@ def _marker(wd: WorkDir) -> dict[str, Any] | None:
 
 def _prepare_dest(wd: WorkDir, fingerprint: dict[str, str], *, overwrite: bool) -> bool:
     """Make DEST (locked) ready for the export; True when it already holds this export,
-    which is then left as it is. The rules are the build's (module docstring)."""
+    which is then left as it is.
+
+    The output folder follows the build's rules (:mod:`tio_data.pipeline.outdir`): it is
+    locked while written; a folder holding anything tio-data did not write is refused;
+    another build or export is replaced only with ``overwrite``; the same export of the same
+    build is left as it is. Everything is written under ``DEST/.work/export`` first and moved
+    into place at the end, manifest last; a killed export is redone by the next run. The
+    output is a pure function of the source build and the format: byte-identical on rerun.
+    """
     contents = survey(wd)
     marker = _marker(wd)
     listed = set(marker["files"]) if marker else set()
@@ -460,7 +445,31 @@ def export_build(
 ) -> dict[str, Any]:
     """Export the finished build ``out`` with its boxes in ``box_format`` (a name of
     ``tio_data.core.boxes.BOX_FORMATS``, or a :class:`BoxFormat`) into the new folder ``dest``;
-    returns the export's manifest (module docstring)."""
+    returns the export's manifest.
+
+    What changes, in every sample of every shard (per_sample and grouped storage alike):
+
+    * each location-token span of ``src_text`` and ``tgt_text`` (four TiO tokens
+      ``<bin_a> <bin_b> <bin_c> <bin_d>``: a ``#region:`` line, a ``region:`` answer, each
+      ``- region:`` line of a detection answer) is replaced by the same box in the chosen
+      language; the text around the spans is kept byte for byte (``region: `` and ``- `` stay);
+    * ``target.tokens`` becomes the target box in that language (``target.box``, pixel xyxy
+      of the stored image, is unchanged), so the JSON says in one field what its text says;
+    * a ``box_format`` field names the language (so a sample read on its own says how to
+      read its boxes).
+
+    Everything else is copied: the same keys and order, the same image bytes (never decoded),
+    the parquet beside each shard with its ``src_text``/``tgt_text``/``target_tokens``
+    columns rewritten and a ``box_format`` column added, ``stats.json`` with the new shard
+    size and hash, ``rejects.jsonl`` and ``evaluation_images.json`` byte for byte, and a
+    manifest of its own (:class:`ExportManifest`) naming the source build by the sha256 of
+    its manifest, the format with its rule and source, and how each box was obtained. Like a
+    build, an export has a dataset card (``README.md``, its features those of
+    :class:`~tio_data.core.schema.ExportedSample`, so ``datasets.load_dataset(DEST)`` reads it with
+    nothing inferred), ``{split}.shards.txt`` and ``{split}.wids.json``
+    (:mod:`tio_data.outputs.dataset_card`); ``tio-data validate`` checks it
+    (:mod:`tio_data.tools.validate`).
+    """
     fmt = get_box_format(box_format) if isinstance(box_format, str) else box_format
     out, dest = Path(out).resolve(), Path(dest).resolve()
     source, source_sha256 = read_source(out)
@@ -483,7 +492,7 @@ def export_build(
     files = sorted(
         [
             *side,
-            *(f"{s}{suffix}" for s in stems for suffix in (".tar", ".parquet", ".stats.json")),
+            *(f"{s}{suffix}" for s in stems for suffix in SHARD_SUFFIXES),
             *hub_file_names(source),
         ]
     )
@@ -499,10 +508,10 @@ def export_build(
         manifest = _write_export(
             out, stage, source, fmt, fingerprint=fingerprint, files=files, progress=progress
         )
-        write_json(stage / "manifest.json", manifest, indent=1)
+        write_json(stage / MANIFEST, manifest, indent=1)
         for name in files:  # each an atomic rename; the manifest last says it is finished
             os.replace(stage / name, dest / name)
-        os.replace(stage / "manifest.json", wd.manifest)
+        os.replace(stage / MANIFEST, wd.manifest)
         remove_work(wd)
     return manifest
 
@@ -519,11 +528,11 @@ def _write_export(
 ) -> dict[str, Any]:
     """Every file of the export under ``stage`` (the names ``files``); its manifest."""
     grouped = source.get("storage") == "grouped"
-    tally = _Tally()
+    tally = _BoxTally()
     infos: list[ShardInfo] = []
     written: list[str] = []
-    with tqdm(
-        total=source["samples"], desc=f"export {fmt.name}", unit="samples", disable=not progress
+    with progress_bar(
+        total=source["samples"], desc=f"export {fmt.name}", unit="samples", enabled=progress
     ) as bar:
         for entry in source["shards"]:
             result = _export_shard(out, entry, stage, fmt, grouped=grouped, tally=tally, bar=bar)

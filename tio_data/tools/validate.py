@@ -1,31 +1,7 @@
-"""Re-read a finished build and check everything the manifest promises.
-
-Per shard: its bytes and sha256 match the manifest; every member is ``{key}.jpg`` or
-``{key}.json``, both present for each key. An item is a sample (``storage:
-per_sample``) or an image group (``storage: grouped``: a valid :class:`ImageGroup`
-whose key is :func:`tio_data.outputs.shard_reader.group_key` of its image and epoch, unique in its
-split, and every sample of which has the group's ``image``), as the manifest's
-``storage`` says. The stored image's sha256 and size
-match its ``image``, and it decodes: each distinct image is decoded once per build,
-whichever samples and shards repeat it (verdicts are kept by sha256). Each sample is a
-valid :class:`Sample`, its key unique in the build, its split, epoch and recipe those of
-the shard; its target tokens parse strictly, agree with the pixel box, and the box lies
-inside the image; the source text has exactly the structure of TiO's prompt (one
-``#instruction:`` line, one ``#context:`` line, at most one ``#region:`` line); a
-training sample's image is not an evaluation image (by id or by the sha256 of its bytes,
-against ``evaluation_images.json``, whose hash the manifest holds). The shard's parquet
-holds one row per sample, the samples in shard order; its ``stats.json`` agrees with the
-shard and the manifest. Overall: the sample counts per split and per
-source/task/style, and the set of shard files, match the manifest.
-
-An export (``manifest.json`` of ``kind: export``, :mod:`tio_data.tools.box_language`) gets the same
-checks in its box language: each sample is an :class:`ExportedSample` whose
-``box_format`` is the manifest's; no TiO location token is left in its texts, every box
-they write decodes in that language and lies in the image; ``target.tokens`` decodes to
-one box within the language's error bound of ``target.box``; the parquet has the
-``box_format`` column; the files copied from the build (``rejects.jsonl``,
-``evaluation_images.json``) are the bytes the manifest hashed, and the training split is
-checked for evaluation images against them.
+"""Re-read a finished build (or an export) and check everything the manifest promises: each
+shard's bytes, every item and sample, the stored images (each distinct one decoded once),
+TiO's prompt structure, no evaluation image in training, the files beside each shard and
+the totals (:func:`validate_build`).
 """
 
 from __future__ import annotations
@@ -73,8 +49,9 @@ from tio_data.outputs.build_folder import (
 )
 from tio_data.outputs.dataset_card import wids_index_name
 from tio_data.outputs.leakage import EvaluationSet, find_leaks
+from tio_data.outputs.names import EVALUATION_IMAGES, MANIFEST, REJECTS, STATS_SUFFIX
+from tio_data.outputs.shard_files import SHARD_META_SCHEMA, ShardStats
 from tio_data.outputs.shard_reader import GROUP_KEY_RE
-from tio_data.pipeline.stages import SHARD_META_SCHEMA, ShardStats
 from tio_data.tools.box_language import format_info
 
 MAX_PROBLEMS_PER_SHARD = 20
@@ -526,7 +503,7 @@ def _tar_items(
 
 def _check_stats(build: _Build, out: Path, shard: _Shard) -> None:
     report, entry = build.report, shard.entry
-    path = out / Path(shard.name).with_suffix(".stats.json").name
+    path = out / Path(shard.name).with_suffix(STATS_SUFFIX).name
     if (problem := build_file_problem(out, path.name)) is not None:
         report.add(path.name, problem)
         return
@@ -679,7 +656,7 @@ def _read_manifest(out: Path, report: ValidationReport) -> dict[str, Any] | None
     try:
         return load_build_manifest(out)
     except BuildFolderError as exc:
-        report.add("manifest.json", str(exc))
+        report.add(MANIFEST, str(exc))
         return None
 
 
@@ -695,18 +672,18 @@ def _setup(out: Path, manifest: dict[str, Any], report: ValidationReport) -> _Bu
     try:
         fmt = get_box_format(name)
     except UnknownNameError as exc:
-        report.add("manifest.json", str(exc))
+        report.add(MANIFEST, str(exc))
         return None
     if format_info(fmt).model_dump() != manifest["box_format"]:
         report.add(
-            "manifest.json",
+            MANIFEST,
             f"box format {name!r} is not the rule this tio-data writes (the export was made by "
             "another version): its boxes cannot be checked",
         )
         return None
     side = manifest["side_files"]
     for file_name, sha256 in side.items():
-        if file_name == "evaluation_images.json":
+        if file_name == EVALUATION_IMAGES:
             continue
         problem = build_file_problem(out, file_name)
         if problem is None:
@@ -714,7 +691,7 @@ def _setup(out: Path, manifest: dict[str, Any], report: ValidationReport) -> _Bu
                 problem = None if _sha256(fh) == sha256 else "not the bytes the manifest hashed"
         if problem is not None:
             report.add(file_name, problem)
-    file_name = "evaluation_images.json"
+    file_name = EVALUATION_IMAGES
     evaluation = _evaluation_set(out, file_name, side.get(file_name), report)
     train_split = manifest["source"]["train_split"]
     recipe = manifest["source"]["recipe"]
@@ -723,7 +700,32 @@ def _setup(out: Path, manifest: dict[str, Any], report: ValidationReport) -> _Bu
 
 def validate_build(out: Path) -> ValidationReport:
     """Check a build folder (or an export's); the report lists every problem found (empty
-    when valid)."""
+    when valid).
+
+    Per shard: its bytes and sha256 match the manifest; every member is ``{key}.jpg`` or
+    ``{key}.json``, both present for each key. An item is a sample (``storage: per_sample``) or an
+    image group (``storage: grouped``: a valid :class:`ImageGroup` whose key is
+    :func:`tio_data.outputs.shard_reader.group_key` of its image and epoch, unique in its split, and
+    every sample of which has the group's ``image``), as the manifest's ``storage`` says. The stored
+    image's sha256 and size match its ``image``, and it decodes: each distinct image is decoded once
+    per build, whichever samples and shards repeat it (verdicts are kept by sha256). Each sample is
+    a valid :class:`Sample`, its key unique in the build, its split, epoch and recipe those of the
+    shard; its target tokens parse strictly, agree with the pixel box, and the box lies inside the
+    image; the source text has exactly the structure of TiO's prompt (one ``#instruction:`` line,
+    one ``#context:`` line, at most one ``#region:`` line); a training sample's image is not an
+    evaluation image (by id or by the sha256 of its bytes, against ``evaluation_images.json``, whose
+    hash the manifest holds). The shard's parquet holds one row per sample, the samples in shard
+    order; its ``stats.json`` agrees with the shard and the manifest. Overall: the sample counts per
+    split and per source/task/style, and the set of shard files, match the manifest.
+
+    An export (``manifest.json`` of ``kind: export``, :mod:`tio_data.tools.box_language`) gets the
+    same checks in its box language: each sample is an :class:`ExportedSample` whose ``box_format``
+    is the manifest's; no TiO location token is left in its texts, every box they write decodes in
+    that language and lies in the image; ``target.tokens`` decodes to one box within the language's
+    error bound of ``target.box``; the parquet has the ``box_format`` column; the files copied from
+    the build (``rejects.jsonl``, ``evaluation_images.json``) are the bytes the manifest hashed, and
+    the training split is checked for evaluation images against them.
+    """
     report = ValidationReport(out)
     manifest = _read_manifest(out, report)
     build = None if manifest is None else _setup(out, manifest, report)
@@ -811,12 +813,12 @@ def _check_build_totals(out: Path, manifest: dict[str, Any], build: _Build) -> N
         parts = rec["rejected"] + rec["excluded"] + rec["not_drawn"] + rec["used"]
         if parts != rec["read"]:
             report.add(f"source {source}", f"records do not add up: {rec}")
-    if (problem := build_file_problem(out, "rejects.jsonl")) is not None:
-        report.add("rejects.jsonl", problem)
+    if (problem := build_file_problem(out, REJECTS)) is not None:
+        report.add(REJECTS, problem)
         return
     lines = 0
-    with open_build_file(out, "rejects.jsonl") as fh:  # counted in chunks: a line may be huge
+    with open_build_file(out, REJECTS) as fh:  # counted in chunks: a line may be huge
         while chunk := fh.read(1 << 20):
             lines += chunk.count(b"\n")
     if lines != manifest["rejects"]["lines"]:
-        report.add("rejects.jsonl", "line count differs from the manifest")
+        report.add(REJECTS, "line count differs from the manifest")

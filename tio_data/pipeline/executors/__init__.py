@@ -1,13 +1,8 @@
-"""Executors only orchestrate: they call a per-task function ``fn(ctx, index)`` for
-every index, in this process, in a pool of processes, or on a Ray cluster. Tasks write
-their own outputs (and a ``.done`` marker last) and the driver reads them back in index
-order, so the result never depends on the executor, the number of workers or the order
-tasks finish in.
-
-The local pool is :mod:`.local`; Ray, an optional extra, is :mod:`.ray`, the only module
-that imports it, imported here only when a Ray executor is asked for, so the pipeline and
-a local build never import ray. Both take their task signature and :class:`ExecutorSpec`
-from :mod:`.spec`.
+"""Executors only orchestrate: they call a per-task function ``fn(ctx, index)`` for every
+index, in this process, in a pool of processes (:mod:`.local`) or on a Ray cluster
+(:mod:`.ray`, imported only when asked for). Tasks write their own outputs and the driver
+reads them back in index order, so the result never depends on the executor, the number
+of workers or the order tasks finish in.
 """
 
 from __future__ import annotations
@@ -17,8 +12,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
 
-from tqdm import tqdm
-
+from tio_data.io.progress import progress_bar
 from tio_data.pipeline.executors.local import local_session, release_memory, run_local
 from tio_data.pipeline.executors.spec import Advance, ExecutorSpec, TaskFn
 
@@ -54,10 +48,11 @@ def run_tasks(
     """Run ``fn(ctx, i)`` for ``i in range(n_tasks)``; returns the sum of what they return
     (records or samples), shown with its rate on the progress bar. A task's exception is
     raised here as the task raised it (type, message, errno and filename), whatever the
-    executor, after the tasks still running have stopped."""
+    executor, after the tasks still running have stopped. The progress is a bar on a
+    terminal, a line every few seconds and at the end in a log (:mod:`tio_data.io.progress`)."""
     total = 0
     start = time.monotonic()
-    bar = tqdm(total=n_tasks, desc=desc, unit="task", disable=not progress, leave=True)
+    bar = progress_bar(total=n_tasks, desc=desc, unit="task", enabled=progress)
 
     def advance(done: int) -> None:
         nonlocal total
