@@ -23,7 +23,7 @@ from tio_data.demo.tree import PROFILE_MARKER
 if TYPE_CHECKING:  # the package imports every module of it at its start: no cycle at runtime
     from tio_data.demo import DemoSummary
 
-GENERATOR_FORMAT = 2
+GENERATOR_FORMAT = 3
 """Bumped whenever a profile tree's bytes change for the same arguments: a cached tree of
 another format is rewritten."""
 
