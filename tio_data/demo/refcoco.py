@@ -26,6 +26,7 @@ from tio_data.demo.scene import (
     _random_objects,
     _side,
 )
+from tio_data.demo.sharing import NO_SHARING, coco_train2014
 from tio_data.demo.writers import _dumps, _hub_schema, _ParquetRows, _Run, demo_writer
 
 REFCOCO_REFS: dict[str, int] = {"train": 40, "val": 8, "testA": 6, "testB": 6}
@@ -53,6 +54,7 @@ class _RefIds:
     dataset's own ref and sentence ids."""
 
     def __init__(self, rng: random.Random) -> None:
+        self.shared = NO_SHARING  # earlier sources' photos, with a profile's sharing
         self.image = _Ids(rng, 900_000_000 + rng.randint(0, 999), 40)
         self.ann = _Ids(rng, 950_000_000 + rng.randint(0, 999), 30)
         self.images_made = 0
@@ -64,6 +66,9 @@ class _RefIds:
 
 
 def _new_image(run: _Run, rng: random.Random, ids: _RefIds) -> _ImageSpec:
+    reused = ids.shared.take()
+    if reused is not None:
+        return reused
     image_id = ids.image.next()
     width, height = run.image_size(rng, "coco")
     spec = _ImageSpec(
@@ -146,6 +151,7 @@ def _dataset_refs(
     scale: int,
     words: Words,
     most_sentences: int,
+    dataset: str,
 ) -> tuple[list[_Ref], list[_ImageSpec], list[_ImageSpec]]:
     """(refs, images in the order made, training images kept for reuse and planting).
 
@@ -156,7 +162,7 @@ def _dataset_refs(
     images: list[_ImageSpec] = []
     pool: list[_ImageSpec] = []
     for split, n in counts.items():
-        n *= scale
+        n = run.n(f"{dataset}/{_BUILD_SPLIT[split]}", n * scale)
         n_reuse = 0 if split == "train" else max(1, round(n * _REUSE_FRACTION))
         if split != "train":
             rng.shuffle(pool)
@@ -187,6 +193,18 @@ def _plus_refs(rng: random.Random, refcoco: list[_Ref]) -> list[_Ref]:
         )
         for r in refcoco
     ]
+
+
+def _first_per_split(run: _Run, dataset: str, refs: list[_Ref]) -> list[_Ref]:
+    """The first refs of each split, as many as the profile gives ``dataset`` (RefCOCO+ has
+    a few refs fewer than RefCOCO); all of them without a profile count."""
+    left = {s: run.n(f"{dataset}/{_BUILD_SPLIT[s]}", -1) for s in _BUILD_SPLIT}
+    kept = []
+    for r in refs:
+        if left[r.split] != 0:
+            left[r.split] -= 1
+            kept.append(r)
+    return kept
 
 
 # --------------------------------------------------------------------------- file contents
@@ -385,14 +403,23 @@ def write_refcoco(
     """
     rng = random.Random(f"{run.seed}:refcoco")
     ids = _RefIds(rng)
-    refcoco, images, train_images = _dataset_refs(run, rng, ids, REFCOCO_REFS, scale, _unc_words, 3)
-    plus = _plus_refs(rng, refcoco)
-    refcocog, g_images, _ = _dataset_refs(run, rng, ids, REFCOCOG_REFS, scale, _umd_words, 2)
+    ids.shared = run.taker(rng, "refcoco", coco_train2014)
+    refcoco, images, train_images = _dataset_refs(
+        run, rng, ids, REFCOCO_REFS, scale, _unc_words, 3, "refcoco"
+    )
+    plus = _first_per_split(run, "refcocoplus", _plus_refs(rng, refcoco))
+    ids.shared = run.taker(rng, "refcocog", coco_train2014)
+    refcocog, g_images, _ = _dataset_refs(
+        run, rng, ids, REFCOCOG_REFS, scale, _umd_words, 2, "refcocog"
+    )
 
     unc = [_ref_dict(r) for r in refcoco]
     instances = _instances(images)
     good_pickle = _pickle(unc)
-    hub_rows = {split: [_hub_row(r) for r in refcoco if r.split == split] for split in _HUB_SPLIT}
+    hub_rows = {
+        split: [_hub_row(r) for r in refcoco if r.split == split and run.variants]
+        for split in _HUB_SPLIT
+    }
     if bad_records:
         template = next(r for r in refcoco if r.split == "train" and r.image is train_images[0])
         planted = _plant_refs(ids, template, len(unc), max(r.ref_id for r in refcoco) + 1)
@@ -412,7 +439,7 @@ def write_refcoco(
     google = [_ref_dict(r, _GOOGLE_SPLIT[r.split]) for r in refcocog]
     umd = [_ref_dict(r) for r in refcocog]
     _write_refer(run, "refcoco/refcocog", {"umd": umd, "google": google}, _instances(g_images))
-    for split, rows in hub_rows.items():
+    for split, rows in hub_rows.items() if run.variants else ():
         path = run.path(f"{HUB_DIR}/data/{_HUB_SPLIT[split]}-00000-of-00001.parquet")
         writer = _ParquetRows(path, REFCOCO_HUB_SCHEMA)
         for row in rows:

@@ -7,11 +7,15 @@ from __future__ import annotations
 import dataclasses
 import json
 import random
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from tio_data.demo.bad_records import _reject
 from tio_data.demo.scene import CATEGORIES, _Ids, _ImageSpec, _random_objects
+from tio_data.demo.sharing import NO_SHARING, Taker, coco_2014
 from tio_data.demo.writers import _Run, demo_writer
 
 VISDIAL_DIALOGS: dict[str, int] = {"train": 30, "val": 8, "test": 8}
@@ -59,6 +63,7 @@ class _File:
     questions: _Texts
     answers: _Texts
     dialogs: list[dict[str, Any]]
+    bulk: np.random.Generator | None = None  # a profile tree's fast draws (see _options)
 
     @property
     def rel(self) -> str:
@@ -118,9 +123,21 @@ def _dialog(rng: random.Random, image: _ImageSpec, split: str) -> _Dialog:
 # --------------------------------------------------------------------------- JSON objects
 
 
-def _options(rng: random.Random, n_answers: int, answer: int | None) -> tuple[list[int], int]:
+def _options(
+    rng: random.Random, n_answers: int, answer: int | None, bulk: np.random.Generator | None
+) -> tuple[list[int], int]:
     """100 distinct answer indices and the position of ``answer`` among them (None: a test
-    round's options, without a known answer; the position is then meaningless)."""
+    round's options, without a known answer; the position is then meaningless).
+
+    ``bulk`` (a profile tree) draws them from numpy: ``random.sample`` would cost minutes at
+    VisDial's 1.2M rounds."""
+    if bulk is not None:
+        order = [i for i in bulk.permutation(n_answers).tolist() if i != answer]
+        if answer is None:
+            return order[:_OPTIONS], 0
+        gt = int(bulk.integers(_OPTIONS))
+        others = order[: _OPTIONS - 1]
+        return [*others[:gt], answer, *others[gt:]], gt
     if answer is None:
         return rng.sample(range(n_answers), _OPTIONS), 0
     others = rng.sample([i for i in range(n_answers) if i != answer], _OPTIONS - 1)
@@ -133,10 +150,10 @@ def _round_json(rng: random.Random, f: _File, q: int, a: int | None, last: bool)
     answer_options``); test rounds as the test file has them."""
     if f.split == "test":
         if last:
-            options, _ = _options(rng, len(f.answers.items), None)
+            options, _ = _options(rng, len(f.answers.items), None, f.bulk)
             return {"question": q, "answer_options": options}
         return {"answer": a, "question": q}
-    options, gt = _options(rng, len(f.answers.items), a)
+    options, gt = _options(rng, len(f.answers.items), a, f.bulk)
     return {"answer": a, "gt_index": gt, "question": q, "answer_options": options}
 
 
@@ -162,8 +179,9 @@ def _new_file(split: str, dialogs: list[_Dialog]) -> _File:
     return f
 
 
-def _document(f: _File) -> tuple[str, list[int]]:
-    """The document's text in the split's key order, and where each dialog starts in it."""
+def _pieces(f: _File) -> Iterator[tuple[str, bool]]:
+    """The document's text in the split's key order, piece by piece (True: the piece is a
+    dialog), so that a train document of 123K dialogs is written without being held whole."""
     parts = {
         "version": json.dumps("1.0"),
         "split": json.dumps(_DOCUMENT_SPLIT[f.split]),
@@ -180,26 +198,38 @@ def _document(f: _File) -> tuple[str, list[int]]:
         "val": ("version", "data", "split"),
         "test": ("split", "version", "data"),
     }[f.split]
-    text, starts = "{", []
+    yield "{", False
     for i, top in enumerate(top_order):
-        text += ", " * (i > 0) + f'"{top}": '
+        yield ", " * (i > 0) + f'"{top}": ', False
         if top != "data":
-            text += parts[top]
+            yield parts[top], False
             continue
-        text += "{"
+        yield "{", False
         for j, key in enumerate(data_order):
-            text += ", " * (j > 0) + f'"{key}": '
+            yield ", " * (j > 0) + f'"{key}": ', False
             if key != "dialogs":
-                text += parts[key]
+                yield parts[key], False
                 continue
-            text += "["
+            yield "[", False
             for k, d in enumerate(f.dialogs):
-                text += ", " * (k > 0)
-                starts.append(len(text))
-                text += json.dumps(d)
-            text += "]"
-        text += "}"
-    return text + "}", starts
+                yield ", " * (k > 0), False
+                yield json.dumps(d), True
+            yield "]", False
+        yield "}", False
+    yield "}", False
+
+
+def _document(f: _File) -> tuple[str, list[int]]:
+    """The document's text, and where each dialog starts in it."""
+    pieces: list[str] = []
+    starts: list[int] = []
+    size = 0  # a list of pieces joined once: += on one string is quadratic here
+    for piece, dialog in _pieces(f):
+        if dialog:
+            starts.append(size)
+        pieces.append(piece)
+        size += len(piece)
+    return "".join(pieces), starts
 
 
 # --------------------------------------------------------------------------- images
@@ -212,8 +242,12 @@ class _VisDialState:
     coco_ids: _Ids
     own_ids: _Ids
     coco_images: int = 0
+    shared: Taker = NO_SHARING  # earlier sources' COCO photos, with a profile's sharing
 
     def train_image(self) -> tuple[int, _ImageSpec]:
+        reused = self.shared.take()
+        if reused is not None:
+            return int(reused.key), reused
         image_id = self.coco_ids.next()
         folder = "val2014" if self.rng.random() < _VAL2014_SHARE else "train2014"
         spec = self._spec(image_id, f"{folder}/COCO_{folder}_{image_id:012d}.jpg")
@@ -241,6 +275,8 @@ def _split_file(state: _VisDialState, split: str, n: int) -> _File:
         image_id, image = state.train_image() if split == "train" else state.own_image(split)
         made.append((image_id, _dialog(state.rng, image, split)))
     f = _new_file(split, [d for _, d in made])
+    if state.run.bulk:
+        f.bulk = np.random.default_rng(state.rng.getrandbits(64))
     f.dialogs = [_dialog_json(state.rng, f, image_id, d) for image_id, d in made]
     return f
 
@@ -344,7 +380,11 @@ def write_visdial(
         coco_ids=_Ids(rng, VISDIAL_TRAIN_ID_BASE + rng.randint(1, 999), 5000),
         own_ids=_Ids(rng, rng.randint(1, 999), 3000),
     )
-    files = {s: _split_file(state, s, n * scale) for s, n in VISDIAL_DIALOGS.items()}
+    state.shared = run.taker(rng, "visdial", coco_2014)
+    files = {
+        s: _split_file(state, s, run.n(f"visdial/{s}", n * scale))
+        for s, n in VISDIAL_DIALOGS.items()
+    }
     counts = {f"visdial/{s}": len(f.dialogs) for s, f in files.items()}
     if bad_records:
         _write_truncated(run, files["train"])
@@ -354,7 +394,9 @@ def write_visdial(
                 rejects.append(_reject(_SOURCE, f.rel, reason, row=len(f.dialogs)))
                 f.dialogs.append(dialog)
     for f in files.values():
-        run.path(f.rel).write_text(_document(f)[0], encoding="utf-8")
+        with run.path(f.rel).open("w", encoding="utf-8") as fh:
+            for piece, _ in _pieces(f):
+                fh.write(piece)
     return counts
 
 
