@@ -303,6 +303,33 @@ class ExistenceSpec(_Strict):
         return self
 
 
+NEAR_DUPLICATE_DISTANCE = 8
+"""The default ``leakage.max_distance``: chosen from ``benchmarks/bench_near_duplicates.py``
+(README, "Leakage"): every resized, re-encoded, brightened, gray and letter-boxed copy and
+most 5 % crops within it, no pair of distinct photos."""
+
+
+class LeakageSpec(_Strict):
+    """Leakage control beyond ids and bytes: near-copies of evaluation images (README,
+    "Leakage"). Each distinct image gets a 64-bit perceptual hash in the image stage; a
+    training record whose image is within ``max_distance`` bits of an evaluation image's
+    is a near-copy."""
+
+    near_duplicates: Literal["exclude", "report", "off"] = Field(
+        default="exclude",
+        description="exclude: near-copies leave the training split (counted per source, the "
+        "pairs in the manifest's exclusion block); report: they are only listed; off: no "
+        "perceptual hash is computed",
+    )
+    max_distance: int = Field(
+        default=NEAR_DUPLICATE_DISTANCE,
+        ge=0,
+        le=16,
+        description="Hamming distance (bits of 64) at or below which two images are "
+        "near-copies; measured in the README's table",
+    )
+
+
 class Recipe(_Strict):
     version: Literal[1] = 1
     name: str = Field(pattern=r"^[A-Za-z0-9_.-]+$")
@@ -341,6 +368,7 @@ class Recipe(_Strict):
     images: ImagesSpec = Field(default_factory=ImagesSpec)
     existence: ExistenceSpec = Field(default_factory=ExistenceSpec)
     tokens: TokensSpec = Field(default_factory=TokensSpec)
+    leakage: LeakageSpec = Field(default_factory=LeakageSpec)
 
     @model_validator(mode="after")
     def _check_references(self) -> Recipe:
@@ -527,6 +555,9 @@ class RecipeExtension(_Strict):
     tokens: TokensSpec | None = Field(
         default=None, description="the fields given replace the base's"
     )
+    leakage: LeakageSpec | None = Field(
+        default=None, description="the fields given replace the base's"
+    )
 
 
 _NULL_IS_A_VALUE = ("evaluation_splits", "exclude_image_ids")
@@ -539,7 +570,7 @@ _REPLACED = (
     "stop_question",
     "unknown_evaluation_images",
 )
-_MERGED = ("shard", "limits", "images", "existence", "tokens")
+_MERGED = ("shard", "limits", "images", "existence", "tokens", "leakage")
 
 
 def _names(values: Iterable[str]) -> str:

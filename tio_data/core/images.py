@@ -50,7 +50,7 @@ import zlib
 from collections import Counter, OrderedDict
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Generic, Literal, Protocol, TypeVar
 
@@ -58,6 +58,7 @@ import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from tio_data.core.boxes import orient_box, oriented_size
+from tio_data.core.perceptual_hash import phash
 from tio_data.io import jpeg_codec
 from tio_data.io.files import tmp_path
 from tio_data.io.safe_io import FileTooLargeError, NotRegularFileError, read_regular
@@ -203,6 +204,7 @@ class ShardImage:
     orientation: int  # the source's EXIF orientation, 1..8
     source_width: int | None = None  # pixels, viewed frame, before any resize
     source_height: int | None = None  # pixels
+    phash: int | None = None  # 64-bit perceptual hash (viewed frame) when asked for
 
     def __post_init__(self) -> None:
         if self.source_width is None:
@@ -840,7 +842,12 @@ def dct_reduction(width: int, height: int, target_width: int, target_height: int
 
 
 def prepare_shard_image(
-    data: bytes, *, scanned: ImageInfo, transform: ImageTransform, max_pixels: int
+    data: bytes,
+    *,
+    scanned: ImageInfo,
+    transform: ImageTransform,
+    max_pixels: int,
+    perceptual: bool = False,
 ) -> ShardImage:
     """The JPEG a shard stores for ``data`` under ``transform``, with one decode at most.
 
@@ -866,28 +873,61 @@ def prepare_shard_image(
     Raises :class:`ImageError` for bad data (the codes of :func:`verify_image`), and
     ``image_size_mismatch`` when the decode finds another frame (format, stored size, mode,
     orientation) than ``scanned`` says: a record's boxes are in ``scanned``'s frame.
+
+    ``perceptual``: also the image's :func:`tio_data.core.perceptual_hash.phash`, from the
+    pixels this decode gives (the stored image's when it is resized); only ``verify:
+    header`` then decodes what it would not (at 1/8 scale, for the hash alone).
     """
     viewed = scanned.oriented_size
     target = fitted_size(*viewed, transform.max_side) if transform.mode == "reencode" else viewed
     if _is_passthrough(scanned) and target == viewed:
-        return _verified_as_is(data, scanned, transform.verify, max_pixels)
+        return _verified_as_is(data, scanned, transform.verify, max_pixels, perceptual)
     if transform.mode == "passthrough":
-        return _transformed(data, scanned, max_pixels, target, JPEG_QUALITY, "pillow")
+        out = _transformed(data, scanned, max_pixels, target, JPEG_QUALITY, "pillow", perceptual)
+        return out
     if transform.codec != "pillow":
-        fast = _codec_transformed(data, scanned, max_pixels, target, transform)
+        fast = _codec_transformed(data, scanned, max_pixels, target, transform, perceptual)
         if fast is not None:
             return fast
-    return _transformed(data, scanned, max_pixels, target, transform.quality, transform.codec)
+    return _transformed(
+        data, scanned, max_pixels, target, transform.quality, transform.codec, perceptual
+    )
 
 
-def _verified_as_is(data: bytes, scanned: ImageInfo, verify: str, max_pixels: int) -> ShardImage:
-    if verify == "header":
+def _verified_as_is(
+    data: bytes, scanned: ImageInfo, verify: str, max_pixels: int, perceptual: bool = False
+) -> ShardImage:
+    if verify == "header" and not perceptual:
         _check_pixels(scanned.width, scanned.height, max_pixels)
         return _stored_as_is(data, scanned)
     reduce = 1 if verify == "full" else dct_reduction(scanned.width, scanned.height, 1, 1)
-    with _decoded(data, max_pixels, reduce=reduce, sha256=scanned.sha256) as (_, info):
+    if verify == "header":  # the hash alone asks for pixels: a 1/8 decode, no verdict
+        _check_pixels(scanned.width, scanned.height, max_pixels)
+        try:
+            with _decoded(data, max_pixels, reduce=reduce, sha256=scanned.sha256) as (im, _):
+                hashed = phash(im)
+        except ImageError:
+            hashed = None  # header: a corrupt image is stored anyway, only without a hash
+        return replace(_stored_as_is(data, scanned), phash=hashed)
+    with _decoded(data, max_pixels, reduce=reduce, sha256=scanned.sha256) as (im, info):
         _check_scanned(info, scanned)
-    return _stored_as_is(data, info)
+        hashed = phash(im) if perceptual else None
+    return replace(_stored_as_is(data, info), phash=hashed)
+
+
+def perceptual_hash_of(data: bytes, *, scanned: ImageInfo, max_pixels: int) -> int:
+    """The :func:`~tio_data.core.perceptual_hash.phash` of an image that is not stored
+    (an evaluation image no output split draws): one decode, at 1/8 scale for a JPEG,
+    in the viewed frame, converted as a stored image would be. :class:`ImageError` for bad
+    data, as :func:`prepare_shard_image`."""
+    reduce = dct_reduction(scanned.width, scanned.height, 1, 1) if scanned.format == "JPEG" else 1
+    with _decoded(data, max_pixels, reduce=reduce, sha256=scanned.sha256) as (im, info):
+        _check_scanned(info, scanned)
+        if im.mode in _PASSTHROUGH_MODES:
+            view = _oriented(im, info.orientation)
+        else:
+            view = _to_rgb8(_oriented(im, info.orientation), data, info)
+        return phash(view)
 
 
 def _transformed(
@@ -897,6 +937,7 @@ def _transformed(
     target: tuple[int, int],
     quality: int,
     codec: str,
+    perceptual: bool = False,
 ) -> ShardImage:
     """Pillow's decode (DCT-scaled for a JPEG), orientation, colour, resize, ``codec``'s
     encode."""
@@ -907,7 +948,8 @@ def _transformed(
             reduce = 1  # not scaled (another format, or Pillow declined)
         rgb = _to_rgb8(_oriented(im, info.orientation), data, info)
     rgb = _resized(rgb, target, _covered(scanned, reduce))
-    return _converted(jpeg_codec.encode(codec, rgb, quality), scanned, rgb)
+    out = _converted(jpeg_codec.encode(codec, rgb, quality), scanned, rgb)
+    return replace(out, phash=phash(rgb)) if perceptual else out
 
 
 def _codec_transformed(
@@ -916,6 +958,7 @@ def _codec_transformed(
     max_pixels: int,
     target: tuple[int, int],
     transform: ImageTransform,
+    perceptual: bool = False,
 ) -> ShardImage | None:
     """The codec's own decode of a YCbCr/gray JPEG, or None to leave the image to Pillow
     (another format or mode, or a JPEG the codec complains about)."""
@@ -930,7 +973,8 @@ def _codec_transformed(
         return None
     rgb = _oriented(Image.fromarray(pixels), scanned.orientation)
     rgb = _resized(rgb, target, _covered(scanned, reduce))
-    return _converted(jpeg_codec.encode(transform.codec, rgb, transform.quality), scanned, rgb)
+    out = _converted(jpeg_codec.encode(transform.codec, rgb, transform.quality), scanned, rgb)
+    return replace(out, phash=phash(rgb)) if perceptual else out
 
 
 def _reduction(scanned: ImageInfo, target: tuple[int, int]) -> int:

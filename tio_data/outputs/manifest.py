@@ -47,7 +47,10 @@ class SourceRecords(_M):
 
     read: int
     rejected: int
-    excluded: int = Field(description="training records whose image is an evaluation image")
+    excluded: int = Field(
+        description="training records whose image is an evaluation image (by id, bytes or, "
+        "with leakage.near_duplicates: exclude, as a near-copy)"
+    )
     not_drawn: int = Field(description="valid records the mixture did not draw")
     used: int = Field(description="records that produced at least one sample")
     rejected_by_reason: dict[str, int]
@@ -63,6 +66,52 @@ class SourceExclusion(_M):
     )
     images_by_id: int
     images_by_content: int
+    records_near_duplicate: int = Field(
+        default=0,
+        description="other training records whose image is within leakage.max_distance of an "
+        "evaluation image's perceptual hash (leakage.near_duplicates: exclude; report: 0)",
+    )
+    images_near_duplicate: int = Field(default=0, description="their distinct images (sha256)")
+
+
+class NearImage(_M):
+    """One side of a near-copy pair: the image (sha256) and the first record showing it."""
+
+    sha256: str
+    source: str
+    split: str
+    uid: str
+    image_id: str
+    path: str | None = Field(description="relative to the sources root; null: embedded")
+
+
+class NearPair(_M):
+    distance: int = Field(description="Hamming distance of the two 64-bit perceptual hashes")
+    train: NearImage
+    evaluation: NearImage
+
+
+class NearDuplicates(_M):
+    """The near-copy check (README, "Leakage"): training images within ``max_distance``
+    bits of an evaluation image's 64-bit perceptual hash."""
+
+    mode: Literal["exclude", "report"]
+    max_distance: int
+    training_images: int = Field(description="distinct training images hashed and compared")
+    evaluation_images: int = Field(description="distinct evaluation images hashed")
+    evaluation_not_hashed: int = Field(
+        description="evaluation images whose decode failed: compared by id and bytes only"
+    )
+    pairs: int = Field(description="(training image, evaluation image) pairs within the distance")
+    training_images_matched: int
+    records: dict[str, int] = Field(
+        description="per source, training records whose image is a near-copy (excluded when "
+        "mode is exclude, else only listed)"
+    )
+    top_pairs: list[NearPair] = Field(
+        description="the closest pairs (at most 50; distance, then hashes), every pair in the "
+        "work folder's plan/near_duplicates.jsonl"
+    )
 
 
 class ExclusionCounts(_M):
@@ -91,6 +140,11 @@ class ExclusionCounts(_M):
     )
     excluded_records: dict[str, int]
     by_source: dict[str, SourceExclusion]
+    near_duplicates: NearDuplicates | None = Field(
+        default=None,
+        description="near-copies of evaluation images; null when leakage.near_duplicates is off "
+        "or no image was decoded (a header-only plan)",
+    )
 
 
 class Exclusion(ExclusionCounts):

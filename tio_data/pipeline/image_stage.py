@@ -39,12 +39,13 @@ from tio_data.core.images import (
     ImageInfo,
     ImageTransform,
     embedded_path,
+    perceptual_hash_of,
     prepare_shard_image,
     read_image,
 )
 from tio_data.io.files import tmp_path
 from tio_data.pipeline.context import BuildContext
-from tio_data.pipeline.pools import Analysis, load_scanned, pool_rows
+from tio_data.pipeline.pools import Analysis, as_bool, load_scanned, pool_rows
 from tio_data.pipeline.stages import read_arrow, write_arrow
 from tio_data.pipeline.workdir import is_done, mark_done
 
@@ -78,44 +79,75 @@ INDEX_SCHEMA = pa.schema(
         ("source_format", pa.string()),
         ("converted", pa.bool_()),
         ("orientation", pa.int8()),
+        ("phash", pa.uint64()),  # perceptual hash; null when near_duplicates is off
+        ("hash_only", pa.bool_()),  # an evaluation image hashed, not stored (no pack)
     ]
 )
 
 
 def list_wanted(ctx: BuildContext, a: Analysis) -> int:
     """Write ``wanted.arrow`` from the pools of ``a`` (the plan's own analysis), once: a
-    rerun reuses it; returns the number of tasks."""
+    rerun reuses it; returns the number of tasks. The pools' images come first (sha256
+    order), then, for the near-copy check, the evaluation images that are not among them
+    (``hash_only``)."""
     wd = ctx.workdir
     if not wd.images_wanted.exists():
         pools = pool_rows(ctx, a)
-        tables = []
-        for source in a.sources:
-            rows = [r for (_, s), r in pools.items() if s == source]
-            if not rows:
-                continue
-            chosen = np.unique(np.concatenate(rows))
-            t = load_scanned(ctx, source, _WANTED_COLUMNS).take(pa.array(chosen))
-            tables.append(t.drop_columns(["file_index", "row"]))
-        wd.images_wanted.parent.mkdir(parents=True, exist_ok=True)
-        if tables:
-            # the first record (sources by name, then scan order) that shows an image
-            # names the file to read; any other has the same bytes
-            wanted = pa.concat_tables(tables).combine_chunks()
-            first = pc.sort_indices(
-                pa.table({"sha": wanted.column("image_sha256"), "i": np.arange(wanted.num_rows)}),
-                sort_keys=[("sha", "ascending"), ("i", "ascending")],
+        stored = _distinct_images(
+            ctx, a, {s: [r for (_, x), r in pools.items() if x == s] for s in a.sources}
+        )
+        stored = stored.append_column("hash_only", pa.array(np.zeros(stored.num_rows, bool)))
+        parts = [stored]
+        if ctx.recipe.leakage.near_duplicates != "off":
+            only = _distinct_images(
+                ctx, a, {s: [evaluation_rows(a, ctx.recipe.train_split, s)] for s in a.sources}
             )
-            wanted = wanted.take(first)
-            shas = wanted.column("image_sha256")
-            keep = np.ones(wanted.num_rows, dtype=bool)
-            if wanted.num_rows > 1:
-                keep[1:] = ~np.asarray(pc.equal(shas[1:], shas[:-1]), dtype=bool)
-            wanted = wanted.filter(pa.array(keep))
-        else:
-            wanted = pa.schema([_scan_field(c) for c in _WANTED_COLUMNS]).empty_table()
-        write_arrow(wd.images_wanted, wanted)
+            only = only.filter(
+                pc.invert(pc.is_in(only.column("image_sha256"), stored.column("image_sha256")))
+            )
+            parts.append(only.append_column("hash_only", pa.array(np.ones(only.num_rows, bool))))
+        wd.images_wanted.parent.mkdir(parents=True, exist_ok=True)
+        write_arrow(wd.images_wanted, pa.concat_tables(parts).combine_chunks())
     n = read_arrow(wd.images_wanted).num_rows
     return -(-n // IMAGES_PER_TASK)
+
+
+def evaluation_rows(a: Analysis, train_split: str, source: str) -> np.ndarray:
+    """Scan rows of ``source`` whose image is an evaluation image the near-copy check
+    compares against: first-seen records of an evaluation split, and training records
+    excluded by id or bytes (an image named as an evaluation image)."""
+    t = a.scanned[source]
+    names = pa.array(a.eval_splits, pa.string())
+    in_eval = as_bool(pc.is_in(t.column("split"), names)) & a.valid[source]
+    return np.flatnonzero(in_eval | a.excluded[source])
+
+
+def _distinct_images(ctx: BuildContext, a: Analysis, rows: dict[str, list[np.ndarray]]) -> pa.Table:
+    """One row per distinct image (``_WANTED_COLUMNS``) of the given scan rows, sorted by
+    sha256: the first record (sources by name, then scan order) that shows an image names
+    the file to read; any other has the same bytes."""
+    tables = []
+    for source in a.sources:
+        chosen = [r for r in rows.get(source, []) if len(r)]
+        if not chosen:
+            continue
+        t = load_scanned(ctx, source, _WANTED_COLUMNS).take(
+            pa.array(np.unique(np.concatenate(chosen)))
+        )
+        tables.append(t.drop_columns(["file_index", "row"]))
+    if not tables:
+        return pa.schema([_scan_field(c) for c in _WANTED_COLUMNS]).empty_table()
+    wanted = pa.concat_tables(tables).combine_chunks()
+    first = pc.sort_indices(
+        pa.table({"sha": wanted.column("image_sha256"), "i": np.arange(wanted.num_rows)}),
+        sort_keys=[("sha", "ascending"), ("i", "ascending")],
+    )
+    wanted = wanted.take(first)
+    shas = wanted.column("image_sha256")
+    keep = np.ones(wanted.num_rows, dtype=bool)
+    if wanted.num_rows > 1:
+        keep[1:] = ~np.asarray(pc.equal(shas[1:], shas[:-1]), dtype=bool)
+    return wanted.filter(pa.array(keep))
 
 
 def _scan_field(name: str) -> pa.Field:
@@ -124,9 +156,9 @@ def _scan_field(name: str) -> pa.Field:
     return SCAN_INDEX_SCHEMA.field(name)
 
 
-def _refused(sha: str, err: ImageError) -> dict[str, Any]:
+def _refused(sha: str, err: ImageError, hash_only: bool = False) -> dict[str, Any]:
     row: dict[str, Any] = dict.fromkeys(INDEX_SCHEMA.names)
-    row.update(source_sha256=sha, ok=False, code=err.code, message=str(err))
+    row.update(source_sha256=sha, ok=False, code=err.code, message=str(err), hash_only=hash_only)
     return row
 
 
@@ -139,6 +171,7 @@ def run_image_task(ctx: BuildContext, index: int) -> int:
     wanted = read_arrow(wd.images_wanted).slice(index * IMAGES_PER_TASK, IMAGES_PER_TASK)
     transform = ImageTransform.from_spec(ctx.recipe.images)
     limits = ctx.recipe.limits
+    perceptual = ctx.recipe.leakage.near_duplicates != "off"
     rows: list[dict[str, Any]] = []
     pack_path = wd.image_pack(index)
     tmp = tmp_path(pack_path)
@@ -152,6 +185,7 @@ def run_image_task(ctx: BuildContext, index: int) -> int:
                 path = embedded_path(wd.images, w["image_embedded"] or "")
             oriented = (w["image_width"], w["image_height"])
             stored = oriented_size(*oriented, w["image_orientation"])  # its own inverse
+            hash_only = bool(w["hash_only"])
             try:
                 data = read_image(path, max_bytes=limits.max_image_bytes)
                 if hashlib.sha256(data).hexdigest() != sha:
@@ -164,8 +198,15 @@ def run_image_task(ctx: BuildContext, index: int) -> int:
                     mode=w["image_mode"],
                     sha256=sha,
                 )
+                if hash_only:
+                    rows.append(_hashed_only(sha, data, scanned, limits.max_image_pixels))
+                    continue
                 shard = prepare_shard_image(
-                    data, scanned=scanned, transform=transform, max_pixels=limits.max_image_pixels
+                    data,
+                    scanned=scanned,
+                    transform=transform,
+                    max_pixels=limits.max_image_pixels,
+                    perceptual=perceptual,
                 )
                 if (shard.source_width, shard.source_height) != oriented:
                     raise ImageError(
@@ -174,7 +215,7 @@ def run_image_task(ctx: BuildContext, index: int) -> int:
                         f"{oriented[0]}x{oriented[1]}",
                     )
             except ImageError as err:
-                rows.append(_refused(sha, err))
+                rows.append(_refused(sha, err, hash_only))
                 continue
             pack.write(shard.jpeg)
             rows.append(
@@ -194,6 +235,8 @@ def run_image_task(ctx: BuildContext, index: int) -> int:
                     "source_format": shard.source_format,
                     "converted": shard.converted,
                     "orientation": shard.orientation,
+                    "phash": shard.phash,
+                    "hash_only": False,
                 }
             )
             offset += len(shard.jpeg)
@@ -203,6 +246,14 @@ def run_image_task(ctx: BuildContext, index: int) -> int:
     return len(rows)
 
 
+def _hashed_only(sha: str, data: bytes, scanned: ImageInfo, max_pixels: int) -> dict[str, Any]:
+    """The index row of an evaluation image hashed for the near-copy check alone."""
+    row: dict[str, Any] = dict.fromkeys(INDEX_SCHEMA.names)
+    value = perceptual_hash_of(data, scanned=scanned, max_pixels=max_pixels)
+    row.update(source_sha256=sha, ok=True, phash=value, hash_only=True)
+    return row
+
+
 def merge_index(ctx: BuildContext, n_tasks: int) -> None:
     """One index for the write stage, in sha256 order (the slices already are)."""
     wd = ctx.workdir
@@ -210,7 +261,7 @@ def merge_index(ctx: BuildContext, n_tasks: int) -> None:
         return
     parts = [read_arrow(wd.image_index_part(i)) for i in range(n_tasks)]
     table = pa.concat_tables(parts) if parts else INDEX_SCHEMA.empty_table()
-    write_arrow(wd.image_index, table.combine_chunks())
+    write_arrow(wd.image_index, table.combine_chunks().sort_by("source_sha256"))
 
 
 def image_failures(ctx: BuildContext) -> dict[str, tuple[str, str]]:
@@ -221,6 +272,7 @@ def image_failures(ctx: BuildContext) -> dict[str, tuple[str, str]]:
         return {}
     t = read_arrow(path)
     t = t.filter(pc.invert(t.column("ok")))  # a mask, not an expression: no query engine
+    t = t.filter(pc.invert(t.column("hash_only")))  # not stored: their failure rejects nothing
     return {
         r["source_sha256"]: (r["code"], r["message"])
         for r in t.select(["source_sha256", "code", "message"]).to_pylist()
@@ -231,6 +283,7 @@ def stage_summary(ctx: BuildContext) -> dict[str, Any]:
     """What the stage did, for the manifest: the transform, the codec and the totals."""
     transform = ImageTransform.from_spec(ctx.recipe.images)
     t = read_arrow(ctx.workdir.image_index)
+    t = t.filter(pc.invert(t.column("hash_only")))  # evaluation images hashed, not stored
     ok = t.filter(t.column("ok"))
     refused = Counter(t.filter(pc.invert(t.column("ok"))).column("code").to_pylist())
     return {
@@ -280,9 +333,9 @@ class StoredImages:
         rows = index.filter(pc.is_in(index.column("source_sha256"), wanted))
         self._by_sha: dict[str, StoredImage] = {}
         for r in rows.to_pylist():
-            if not r["ok"]:  # the plan rejected its records: a bug if a sample asks for it
+            if not r["ok"] or r["hash_only"]:  # a bug if a sample asks for it
                 continue
-            del r["ok"], r["code"], r["message"]
+            del r["ok"], r["code"], r["message"], r["phash"], r["hash_only"]
             self._by_sha[r["source_sha256"]] = StoredImage(**r)
         self._packs: dict[int, int] = {}
 

@@ -41,6 +41,7 @@ from tio_data.outputs.manifest import ExclusionCounts, MixingEntry
 from tio_data.pipeline.context import BuildContext
 from tio_data.pipeline.hashing import hash64
 from tio_data.pipeline.image_stage import image_failures
+from tio_data.pipeline.near_duplicates import find_near_copies
 from tio_data.pipeline.pools import Analysis, analyse, as_bool, pool_rows
 from tio_data.pipeline.render import encode_choice
 from tio_data.pipeline.scan import (
@@ -260,6 +261,30 @@ def _image_rejects(
     return refused, rejects
 
 
+def _train_pool(
+    pools: dict[tuple[str, str], np.ndarray], train: str, source: str, n: int, refused: np.ndarray
+) -> np.ndarray:
+    """The scan rows of ``source`` the training split may draw, refused images left out."""
+    rows = pools.get((train, source))
+    if rows is None:
+        return np.zeros(0, dtype=np.int64)
+    return rows[~refused[rows]]
+
+
+def _by_source(a: Analysis, near: dict[str, np.ndarray] | None) -> dict[str, dict[str, int]]:
+    """The id and content exclusions per source, with the near-copies excluded."""
+    out = {}
+    for s, counts in a.exclusion_by_source.items():
+        hit = near[s] if near is not None else np.zeros(a.scanned[s].num_rows, dtype=bool)
+        shas = a.scanned[s].column("image_sha256").filter(pa.array(hit))
+        out[s] = {
+            **counts,
+            "records_near_duplicate": int(hit.sum()),
+            "images_near_duplicate": len(set(shas.to_pylist())),
+        }
+    return out
+
+
 def make_plan(ctx: BuildContext, analysis: Analysis | None = None) -> PlanSummary:
     """Compute and persist the plan; returns its summary (also written to plan.json).
     ``analysis``: the one the image stage listed its work from (computed here if None)."""
@@ -269,9 +294,20 @@ def make_plan(ctx: BuildContext, analysis: Analysis | None = None) -> PlanSummar
     recipe = ctx.recipe
     seed = recipe.seed
     a = analysis if analysis is not None else analyse(ctx)
-    sources, scanned, valid, excluded = a.sources, a.scanned, a.valid, a.excluded
+    sources, scanned, valid = a.sources, a.scanned, a.valid
+    excluded = dict(a.excluded)  # by id and bytes; near-copies are added below
     all_pools = pool_rows(ctx, a)
     refused, image_rejects = _image_rejects(ctx, a, all_pools)
+    train = recipe.train_split
+    near = find_near_copies(
+        ctx,
+        a,
+        {s: _train_pool(all_pools, train, s, a.scanned[s].num_rows, refused[s]) for s in sources},
+    )
+    for s in sources:  # exclude mode: near-copies leave the pools with the refused images
+        hit = near.excluded(s)
+        if hit is not None:
+            excluded[s] = excluded[s] | hit
     used: dict[str, np.ndarray] = {s: np.zeros(scanned[s].num_rows, dtype=bool) for s in sources}
 
     mixing: list[MixingEntry] = []
@@ -282,7 +318,7 @@ def make_plan(ctx: BuildContext, analysis: Analysis | None = None) -> PlanSummar
         pools: dict[str, np.ndarray] = {}
         for s in {e.source for e in spec.tasks}:
             rows = all_pools[(split, s)]
-            pools[s] = rows[~refused[s][rows]]
+            pools[s] = rows[~refused[s][rows] & ~excluded[s][rows]]
         counts = [len(pools[e.source]) for e in spec.tasks]
         raw_n = [int(e.p * c) for e, c in zip(spec.tasks, counts, strict=True)]
         final_n = _round_down(raw_n, spec.round_total_to)
@@ -383,7 +419,8 @@ def make_plan(ctx: BuildContext, analysis: Analysis | None = None) -> PlanSummar
                 "rejected_evaluation_records_without_image": evaluation.without_image,
                 "unknown_evaluation_images": list(evaluation.unknown),
                 "excluded_records": {s: int(excluded[s].sum()) for s in sources},
-                "by_source": a.exclusion_by_source,
+                "by_source": _by_source(a, near.rows if near.exclude else None),
+                "near_duplicates": near.summary,
             }
         ),
     )

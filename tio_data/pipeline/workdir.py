@@ -20,6 +20,7 @@
         prepared/{i:05d}.pack + .arrow + .done   the JPEGs of a slice, and their index
         prepared/index.arrow      every slice's index, merged (sha256 order)
         plan/{split}.parquet, plan.json
+        plan/near_duplicates.jsonl  training images near an evaluation image, one pair a line
         write/{split}-{index:06d}.rejects.jsonl + .done
 
 Every task writes its outputs under temporary names and renames them into place, then
@@ -99,6 +100,13 @@ class WorkDir:
         """The evaluation image set the plan kept out of training, read by finalize's
         leakage check (and copied to OUT as :attr:`evaluation_images`)."""
         return self.plan_dir / "evaluation_images.json"
+
+    @property
+    def plan_near_duplicates(self) -> Path:
+        """Every (training image, evaluation image) pair within ``leakage.max_distance``
+        (JSON lines, :class:`tio_data.outputs.manifest.NearPair`), sorted by distance then
+        hashes; the manifest keeps the closest."""
+        return self.plan_dir / "near_duplicates.jsonl"
 
     def shard_name(self, split: str, index: int) -> str:
         return f"{split}-{index:06d}"

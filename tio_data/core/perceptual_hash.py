@@ -1,0 +1,261 @@
+"""A 64-bit perceptual hash of an image, and an index that finds hashes within a distance.
+
+Why: leakage control by id and bytes misses the same photo re-encoded, resized or lightly
+cropped under another id (README, "Leakage"). The image stage already decodes every image
+once; :func:`phash` turns that decode (full size, or a reduced-size JPEG decode) into 64 bits
+for almost nothing: the pixels are area-averaged to 32 x 32 gray, the 8 x 8 lowest
+frequencies of their 2-D DCT-II are kept, and each bit says whether a coefficient is above
+their median (the classic "pHash" of Zauner 2010, as ``imagehash.phash`` computes it, with
+an area filter instead of Lanczos so that a full decode and a 1/8 DCT-scaled decode give the
+same hash within a bit or two).
+
+It is deliberately **not** flip-invariant: a horizontal flip negates every coefficient of
+odd horizontal frequency, about half the bits change, and for grounding a mirrored photo is
+another sample (left and right swap meaning).
+
+Uniform borders are trimmed before hashing (:func:`_trimmed`): a letter-boxed copy then
+hashes its picture, not its bars.
+
+:class:`HammingIndex` is multi-index hashing (Norouzi et al. 2012): the 64 bits are cut
+into ``d + 1`` bands; two hashes within Hamming distance ``d`` agree exactly on at least
+one band (pigeonhole), so only the pairs sharing a band value are compared, never all pairs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from functools import cache
+
+import numpy as np
+from PIL import Image
+
+HASH_BITS = 64
+_SIDE = 32  # the gray image the DCT sees is an area average to 32 x 32
+_LOW = 8  # the lowest 8 x 8 frequencies make the 64 bits
+_SAMPLE = 128  # a larger decode is point-sampled to at most this many pixels a side first
+_BORDER_RANGE = 10  # 8-bit levels: a row or column this flat (max - min) is a border
+_BORDER_STEP = 12  # ... and within this of the outermost line's mean
+_MAX_TRIM = 0.34  # at most this share of a side is trimmed from each end
+
+
+@cache
+def _dct_rows() -> np.ndarray:
+    """The first :data:`_LOW` rows of the orthonormal DCT-II matrix of size :data:`_SIDE`."""
+    n = np.arange(_SIDE)
+    k = np.arange(_LOW)[:, None]
+    m = np.cos(np.pi * (2 * n + 1) * k / (2 * _SIDE)) * np.sqrt(2.0 / _SIDE)
+    m[0] /= np.sqrt(2.0)
+    return m
+
+
+def _area(n_in: int) -> np.ndarray:
+    """(:data:`_SIDE`, n_in): the weights of an area average of n_in pixels to _SIDE."""
+    edges = np.arange(_SIDE + 1) * (n_in / _SIDE)
+    lo, hi = edges[:-1, None], edges[1:, None]
+    px = np.arange(n_in)[None, :]
+    overlap = np.clip(np.minimum(hi, px + 1) - np.maximum(lo, px), 0.0, None)
+    return overlap / (n_in / _SIDE)
+
+
+@cache
+def _projections(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """(8 x height, width x 8): the area average to 32 x 32 and the low DCT in one product."""
+    d = _dct_rows()
+    return (d @ _area(height)).astype(np.float32), (d @ _area(width)).T.astype(np.float32)
+
+
+def sampled_gray(im: Image.Image) -> np.ndarray:
+    """The pixels the hash reads: ``im`` point-sampled (Pillow's nearest) to at most
+    :data:`_SAMPLE` pixels a side, in gray (``L``), as float32. Point samples, not an area
+    average of every pixel: averaging a full-size decode would cost a fifth of the decode
+    (measured), sampling costs a few percent, and the 32 x 32 area average after it smooths
+    what sampling adds."""
+    w, h = im.size
+    if w > _SAMPLE or h > _SAMPLE:
+        im = im.resize((min(w, _SAMPLE), min(h, _SAMPLE)), Image.Resampling.NEAREST)
+    if im.mode != "L":
+        im = im.convert("L")
+    return np.asarray(im, dtype=np.float32)
+
+
+class _EdgeStarts(dict):
+    """(width, height) -> where each of the 4 edges starts in their concatenation."""
+
+    def __missing__(self, key: tuple[int, int]) -> np.ndarray:
+        w, h = key
+        self[key] = value = np.array([0, w, 2 * w, 2 * w + h])
+        return value
+
+
+_EDGE_STARTS = _EdgeStarts()
+
+
+def _trimmed(gray: np.ndarray) -> np.ndarray:
+    """``gray`` without uniform bars (letter- or pillar-boxing) at its edges."""
+    h, w = gray.shape
+    edges = np.concatenate((gray[0], gray[-1], gray[:, 0], gray[:, -1]))
+    ranges = np.maximum.reduceat(edges, _EDGE_STARTS[w, h]) - np.minimum.reduceat(
+        edges, _EDGE_STARTS[w, h]
+    )
+    if ranges.min() > _BORDER_RANGE:
+        return gray  # no edge is flat: no border (the common case, two reductions)
+    top, bottom = _kept(h, lambda i: gray[i])
+    left, right = _kept(w, lambda i: gray[:, i])
+    if (top, bottom, left, right) == (0, h, 0, w) or bottom - top < 8 or right - left < 8:
+        return gray
+    return gray[top:bottom, left:right]
+
+
+def _kept(n: int, line: Callable[[int], np.ndarray]) -> tuple[int, int]:
+    """(first, stop) of the lines (rows or columns, ``line(i)``) that are not a border: a
+    border is a run of flat lines from an edge, each within :data:`_BORDER_STEP` of the
+    outermost one's mean, at most :data:`_MAX_TRIM` of the side."""
+    limit = int(n * _MAX_TRIM)
+
+    def flat(i: int, ref: float) -> bool:
+        v = line(i)
+        return (
+            float(v.max() - v.min()) <= _BORDER_RANGE and abs(float(v.mean()) - ref) <= _BORDER_STEP
+        )
+
+    start, stop = 0, n
+    ref = float(line(0).mean())
+    while start < limit and flat(start, ref):
+        start += 1
+    ref = float(line(n - 1).mean())
+    while n - stop < limit and flat(stop - 1, ref):
+        stop -= 1
+    # the line where bar and picture meet is a blend of both: drop it too
+    if start:
+        start = min(start + 1, limit)
+    if stop < n:
+        stop = max(stop - 1, n - limit)
+    return start, stop
+
+
+def phash(im: Image.Image) -> int:
+    """The 64-bit perceptual hash of ``im`` (any mode Pillow converts to ``L``), as an
+    unsigned int: bit 63 is the DC coefficient, then row by row (vertical frequency major)."""
+    return gray_phash(sampled_gray(im))
+
+
+def gray_phash(gray: np.ndarray) -> int:
+    """:func:`phash` of gray pixels (height x width, 0..255)."""
+    gray = _trimmed(gray)
+    left, right = _projections(*gray.shape)
+    low = (left @ gray @ right).ravel()
+    middle = np.partition(low, (31, 32))
+    bits = low > (middle[31] + middle[32]) / 2  # the median of 64 values
+    return int.from_bytes(np.packbits(bits).tobytes(), "big")
+
+
+def hamming(a: int, b: int) -> int:
+    """Bits in which two hashes differ."""
+    return (a ^ b).bit_count()
+
+
+def popcount64(x: np.ndarray) -> np.ndarray:
+    """Set bits of each uint64 (SWAR, for numpy versions without ``bitwise_count``)."""
+    x = x.astype(np.uint64, copy=True)
+    x -= (x >> np.uint64(1)) & np.uint64(0x5555555555555555)
+    x = (x & np.uint64(0x3333333333333333)) + ((x >> np.uint64(2)) & np.uint64(0x3333333333333333))
+    x = (x + (x >> np.uint64(4))) & np.uint64(0x0F0F0F0F0F0F0F0F)
+    return ((x * np.uint64(0x0101010101010101)) >> np.uint64(56)).astype(np.int64)
+
+
+def bands(max_distance: int) -> list[tuple[int, int]]:
+    """(shift, width) of the ``max_distance + 1`` bands the 64 bits are cut into, widths
+    differing by at most one bit."""
+    m = max_distance + 1
+    if not 1 <= m <= HASH_BITS:
+        raise ValueError(f"max_distance must be 0..{HASH_BITS - 1}, got {max_distance}")
+    out, shift = [], 0
+    for i in range(m):
+        width = HASH_BITS // m + (1 if i < HASH_BITS % m else 0)
+        out.append((shift, width))
+        shift += width
+    return out
+
+
+@dataclass(frozen=True)
+class Match:
+    """A query hash within the distance of an indexed one (positions in their arrays)."""
+
+    query: int
+    indexed: int
+    distance: int
+
+
+class HammingIndex:
+    """Hashes (uint64) indexed for the query "which are within ``max_distance`` bits?".
+
+    Per band, the indexed positions sorted by the band's value: a query's candidates are
+    the runs with its band values (binary search), verified by popcount. Each pair is found
+    once, whatever the number of bands it shares. The work is the number of candidates,
+    about ``queries x indexed x bands / 2^(64 / bands)`` for spread hashes: near linear
+    for small distances (measured in ``benchmarks/bench_near_duplicates.py``)."""
+
+    def __init__(self, hashes: np.ndarray, max_distance: int) -> None:
+        self.hashes = np.asarray(hashes, dtype=np.uint64)
+        self.max_distance = max_distance
+        self._bands = bands(max_distance)
+        self._sorted: list[tuple[np.ndarray, np.ndarray]] = []
+        for shift, width in self._bands:
+            key = _band(self.hashes, shift, width)
+            order = np.argsort(key, kind="stable")
+            self._sorted.append((key[order], order))
+
+    def search(self, queries: np.ndarray, chunk: int = 1 << 22) -> list[Match]:
+        """Every (query, indexed) pair within the distance, sorted by query then indexed
+        position; ``chunk`` bounds the candidates verified at once (memory)."""
+        queries = np.asarray(queries, dtype=np.uint64)
+        found_q: list[np.ndarray] = []
+        found_i: list[np.ndarray] = []
+        for (shift, width), (keys, order) in zip(self._bands, self._sorted, strict=True):
+            qk = _band(queries, shift, width)
+            lo = np.searchsorted(keys, qk, side="left")
+            hi = np.searchsorted(keys, qk, side="right")
+            counts = hi - lo
+            for q, i in _candidate_chunks(lo, counts, chunk):
+                idx = order[i]
+                dist = popcount64(queries[q] ^ self.hashes[idx])
+                near = dist <= self.max_distance
+                found_q.append(q[near])
+                found_i.append(idx[near])
+        if not found_q:
+            return []
+        q = np.concatenate(found_q)
+        i = np.concatenate(found_i)
+        pairs = np.unique(np.stack([q, i], axis=1), axis=0) if len(q) else np.empty((0, 2))
+        out = []
+        for qi, ii in pairs.tolist():
+            d = hamming(int(queries[qi]), int(self.hashes[ii]))
+            out.append(Match(query=int(qi), indexed=int(ii), distance=d))
+        return out
+
+
+def _band(hashes: np.ndarray, shift: int, width: int) -> np.ndarray:
+    mask = np.uint64((1 << width) - 1)
+    return (hashes >> np.uint64(shift)) & mask
+
+
+def _candidate_chunks(
+    lo: np.ndarray, counts: np.ndarray, chunk: int
+) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """(query positions, sorted positions) of every candidate, at most about ``chunk`` at a
+    time: query q's candidates are sorted positions lo[q] .. lo[q] + counts[q] - 1."""
+    total = np.cumsum(counts)
+    start = 0
+    n = len(counts)
+    while start < n:
+        base = total[start - 1] if start else 0
+        stop = int(np.searchsorted(total, base + chunk, side="right"))
+        stop = max(stop, start + 1)
+        c = counts[start:stop]
+        if c.sum():
+            q = np.repeat(np.arange(start, stop), c)
+            first = np.repeat(lo[start:stop] - (np.cumsum(c) - c), c)
+            i = first + np.arange(int(c.sum()))
+            yield q, i
+        start = stop
