@@ -156,7 +156,9 @@ def hamming(a: int, b: int) -> int:
 
 
 def popcount64(x: np.ndarray) -> np.ndarray:
-    """Set bits of each uint64 (SWAR, for numpy versions without ``bitwise_count``)."""
+    """Set bits of each uint64: numpy's ``bitwise_count`` (numpy 2), else SWAR."""
+    if hasattr(np, "bitwise_count"):
+        return np.bitwise_count(np.asarray(x, dtype=np.uint64)).astype(np.int64)
     x = x.astype(np.uint64, copy=True)
     x -= (x >> np.uint64(1)) & np.uint64(0x5555555555555555)
     x = (x & np.uint64(0x3333333333333333)) + ((x >> np.uint64(2)) & np.uint64(0x3333333333333333))

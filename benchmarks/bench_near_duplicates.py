@@ -1,0 +1,287 @@
+"""Near-copies of evaluation images: recall per kind of copy, false matches, cost.
+
+On photo-like JPEGs at the real sizes (``tio_data.demo.photos``: a COCO set, 640x480 /
+480x640 / 640x427, and an OpenImages set, 1024-1600 px on the long side), each photo plays
+an evaluation image, hashed as the image stage hashes an evaluation image no split draws
+(``perceptual_hash_of``: a 1/8 decode). Its copies are made the way the web and the hubs
+make them (each saved as a JPEG at quality 90, then hashed as a training image is: the
+image stage's full decode, ``prepare_shard_image(perceptual=True)``):
+
+* resized to 50 % and 25 % (bicubic);
+* re-encoded at JPEG quality 30, 50, 70 and 95 (the copy itself at that quality);
+* cropped by 2, 5 and 10 % of each side's length (split between its two ends at random);
+* brightened (x1.3) and darkened (x0.7);
+* converted to gray;
+* letter-boxed: padded with black bars to a square, and to 16:9 (pillar-boxed portraits);
+* and, as a control that must not match, mirrored (a horizontal flip).
+
+Printed: recall per kind at several distances; false matches among all pairs of distinct
+photos at each distance (with the number of pairs and the smallest distance found); the
+hash's extra CPU time per image as a ratio of the image stage's own (``prepare_shard_image``
+with and without ``perceptual``, back to back on each image, defaults: passthrough, full
+verification; and reencode to 512 px); and the index's time for TiO's size (135K training x
+30K evaluation hashes, uniform random: the candidates per query then follow the formula).
+
+Usage: .venv/bin/python benchmarks/bench_near_duplicates.py [--coco 400] [--openimages 150]
+       [--rounds 5] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import io
+import json
+import random
+import statistics
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+from PIL import Image, ImageEnhance
+
+from tio_data.config.recipe import ImagesSpec
+from tio_data.core.images import (
+    ImageInfo,
+    ImageTransform,
+    inspect_image,
+    perceptual_hash_of,
+    prepare_shard_image,
+)
+from tio_data.core.perceptual_hash import HammingIndex, hamming, popcount64
+from tio_data.demo.photos import DemoImages, Family, render_photo
+from tio_data.demo.scene import _ImageSpec
+
+MAX_PIXELS = 100_000_000
+DISTANCES = (4, 6, 8, 10, 12)
+COPY_QUALITY = 90
+
+
+def photo_set(family: Family, n: int, seed: int) -> list[bytes]:
+    """``n`` photo-like JPEGs of ``family`` at the sizes ``DemoImages`` draws for it."""
+    images = DemoImages(style="photo")
+    rng = random.Random(f"{seed}:bench_near_duplicates:{family}")
+    out = []
+    for i in range(n):
+        width, height = images.size(rng, family)
+        spec = _ImageSpec(
+            key=str(i), rel_path=f"{family}/{i}.jpg", width=width, height=height, objects=()
+        )
+        out.append(render_photo(spec, seed, images, family))
+    return out
+
+
+def _jpeg(im: Image.Image, quality: int = COPY_QUALITY) -> bytes:
+    buf = io.BytesIO()
+    im.save(buf, format="JPEG", quality=quality)
+    return buf.getvalue()
+
+
+def _crop(share: float) -> Callable[[Image.Image, random.Random], Image.Image]:
+    def crop(im: Image.Image, rng: random.Random) -> Image.Image:
+        w, h = im.size
+        cw, ch = round(w * share), round(h * share)
+        left, top = rng.randint(0, cw), rng.randint(0, ch)
+        return im.crop((left, top, w - (cw - left), h - (ch - top)))
+
+    return crop
+
+
+def _boxed(aspect: float) -> Callable[[Image.Image, random.Random], Image.Image]:
+    """Padded with black bars to ``aspect`` (width / height; a portrait gets its inverse)."""
+
+    def boxed(im: Image.Image, rng: random.Random) -> Image.Image:
+        w, h = im.size
+        a = aspect if w >= h else 1 / aspect
+        if w / h < a:
+            size = (round(h * a), h)
+        else:
+            size = (w, round(w / a))
+        canvas = Image.new("RGB", size, (0, 0, 0))
+        canvas.paste(im, ((size[0] - w) // 2, (size[1] - h) // 2))
+        return canvas
+
+    return boxed
+
+
+def _resized(share: float) -> Callable[[Image.Image, random.Random], Image.Image]:
+    def resized(im: Image.Image, rng: random.Random) -> Image.Image:
+        w, h = im.size
+        return im.resize((round(w * share), round(h * share)), Image.Resampling.BICUBIC)
+
+    return resized
+
+
+KINDS: dict[str, Callable[[Image.Image, random.Random], Image.Image | bytes]] = {
+    "resize 50%": _resized(0.5),
+    "resize 25%": _resized(0.25),
+    **{f"JPEG q{q}": (lambda q: lambda im, rng: _jpeg(im, q))(q) for q in (30, 50, 70, 95)},
+    "crop 2%": _crop(0.02),
+    "crop 5%": _crop(0.05),
+    "crop 10%": _crop(0.10),
+    "brighter x1.3": lambda im, rng: ImageEnhance.Brightness(im).enhance(1.3),
+    "darker x0.7": lambda im, rng: ImageEnhance.Brightness(im).enhance(0.7),
+    "gray": lambda im, rng: im.convert("L"),
+    "letter-box 1:1": _boxed(1.0),
+    "letter-box 16:9": _boxed(16 / 9),
+    "mirrored (control)": lambda im, rng: im.transpose(Image.Transpose.FLIP_LEFT_RIGHT),
+}
+
+
+def _scanned(data: bytes) -> ImageInfo:
+    return inspect_image(data, max_pixels=MAX_PIXELS)
+
+
+def training_hash(data: bytes, transform: ImageTransform) -> int:
+    """A training image's hash: the image stage's own decode."""
+    shard = prepare_shard_image(
+        data, scanned=_scanned(data), transform=transform, max_pixels=MAX_PIXELS, perceptual=True
+    )
+    assert shard.phash is not None
+    return shard.phash
+
+
+def evaluation_hash(data: bytes) -> int:
+    """An evaluation image's hash when no split draws it: the hash-only 1/8 decode."""
+    return perceptual_hash_of(data, scanned=_scanned(data), max_pixels=MAX_PIXELS)
+
+
+def recall(photos: list[bytes], transform: ImageTransform, seed: int) -> dict[str, list[int]]:
+    """Per kind, the distance of each copy to its photo."""
+    out: dict[str, list[int]] = {k: [] for k in KINDS}
+    for n, data in enumerate(photos):
+        original = evaluation_hash(data)
+        with Image.open(io.BytesIO(data)) as im:
+            im.load()
+            for kind, make in KINDS.items():
+                rng = random.Random(f"{seed}:{n}:{kind}")
+                copy = make(im, rng)
+                copy_bytes = copy if isinstance(copy, bytes) else _jpeg(copy)
+                out[kind].append(hamming(original, training_hash(copy_bytes, transform)))
+    return out
+
+
+def false_matches(hashes: list[int]) -> tuple[int, dict[int, int], int]:
+    """(pairs, distance -> pairs at or below it, smallest distance) over all pairs."""
+    h = np.array(hashes, dtype=np.uint64)
+    i, j = np.triu_indices(len(h), k=1)
+    d = popcount64(h[i] ^ h[j])
+    return len(d), {t: int((d <= t).sum()) for t in DISTANCES}, int(d.min())
+
+
+def _cpu(f: Callable[[], object]) -> float:
+    t = time.process_time()
+    f()
+    return time.process_time() - t
+
+
+def stage_cost(photos: list[bytes], transform: ImageTransform, rounds: int) -> tuple[float, float]:
+    """(seconds per image without the hash, ratio with it): the image stage's per-image work
+    (sha256 of the bytes, ``prepare_shard_image``), the two variants back to back per image,
+    the median over rounds of the totals."""
+    scanned = [_scanned(d) for d in photos]
+
+    def one(data: bytes, info: ImageInfo, perceptual: bool) -> None:
+        hashlib.sha256(data).hexdigest()
+        prepare_shard_image(
+            data, scanned=info, transform=transform, max_pixels=MAX_PIXELS, perceptual=perceptual
+        )
+
+    base, with_hash = [], []
+    for r in range(rounds):
+        a = b = 0.0
+        for data, info in zip(photos, scanned, strict=True):
+            if r % 2:
+                b += _cpu(lambda: one(data, info, True))
+                a += _cpu(lambda: one(data, info, False))
+            else:
+                a += _cpu(lambda: one(data, info, False))
+                b += _cpu(lambda: one(data, info, True))
+        base.append(a)
+        with_hash.append(b)
+    a, b = statistics.median(base), statistics.median(with_hash)
+    return a / len(photos), b / a
+
+
+def index_time(n_train: int, n_eval: int, distance: int, seed: int) -> tuple[float, int]:
+    """(CPU seconds, pairs found) of indexing ``n_eval`` random hashes and searching
+    ``n_train``."""
+    rng = np.random.default_rng(seed)
+    train = rng.integers(0, 2**63, n_train, dtype=np.uint64) * np.uint64(2) + rng.integers(
+        0, 2, n_train, dtype=np.uint64
+    )
+    evaluation = rng.integers(0, 2**63, n_eval, dtype=np.uint64) * np.uint64(2)
+    t = time.process_time()
+    found = HammingIndex(evaluation, distance).search(train)
+    return time.process_time() - t, len(found)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--coco", type=int, default=400, help="photos of the COCO set")
+    parser.add_argument("--openimages", type=int, default=150, help="photos of the OpenImages set")
+    parser.add_argument("--rounds", type=int, default=5, help="rounds of the cost measurement")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--index-train", type=int, default=135_000)
+    parser.add_argument("--index-eval", type=int, default=30_000)
+    parser.add_argument("--json", type=Path, help="also write the results here")
+    args = parser.parse_args(argv)
+
+    photos = photo_set("coco", args.coco, args.seed) + photo_set(
+        "openimages", args.openimages, args.seed
+    )
+    default = ImageTransform.from_spec(ImagesSpec())
+    result: dict[str, object] = {"photos": len(photos)}
+
+    distances = recall(photos, default, args.seed)
+    print(f"recall on {len(photos)} photos ({args.coco} COCO, {args.openimages} OpenImages)")
+    print("| copy | " + " | ".join(f"d <= {t}" for t in DISTANCES) + " | median | max |")
+    print("|---|" + "---|" * (len(DISTANCES) + 2))
+    table = {}
+    for kind, ds in distances.items():
+        shares = [sum(d <= t for d in ds) / len(ds) for t in DISTANCES]
+        table[kind] = {"recall": dict(zip(DISTANCES, shares, strict=True)), "max": max(ds)}
+        cells = " | ".join(f"{100 * s:.1f} %" for s in shares)
+        print(f"| {kind} | {cells} | {statistics.median(ds):g} | {max(ds)} |")
+    result["recall"] = table
+
+    for name, hashes in (
+        ("evaluation hashes (1/8 decode)", [evaluation_hash(d) for d in photos]),
+        ("training hashes (full decode)", [training_hash(d, default) for d in photos]),
+    ):
+        pairs, within, smallest = false_matches(hashes)
+        print(
+            f"false matches among {pairs:,} pairs of distinct photos, {name}: "
+            + ", ".join(f"d <= {t}: {n}" for t, n in within.items())
+            + f"; smallest distance {smallest}"
+        )
+        result[f"false_matches {name}"] = {"pairs": pairs, "within": within, "min": smallest}
+
+    for label, transform in (
+        ("passthrough, verify full (defaults)", default),
+        ("reencode max_side 512", ImageTransform.from_spec(ImagesSpec(mode="reencode", max_side=512))),
+    ):
+        per_image, ratio = stage_cost(photos[: max(40, len(photos) // 4)], transform, args.rounds)
+        print(
+            f"image stage, {label}: {1e3 * per_image:.2f} ms per image; with the hash "
+            f"{ratio:.3f}x (+{100 * (ratio - 1):.1f} %)"
+        )
+        result[f"cost {label}"] = {"per_image_s": per_image, "ratio": ratio}
+
+    for d in DISTANCES:
+        seconds, found = index_time(args.index_train, args.index_eval, d, args.seed)
+        print(
+            f"index: {args.index_train:,} x {args.index_eval:,} random hashes, d <= {d}: "
+            f"{seconds:.2f} s CPU ({found} pairs)"
+        )
+        result[f"index d{d}"] = seconds
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=1, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
