@@ -3,9 +3,9 @@
 On photo-like JPEGs at the real sizes (``tio_data.demo.photos``: a COCO set, 640x480 /
 480x640 / 640x427, and an OpenImages set, 1024-1600 px on the long side), each photo plays
 an evaluation image, hashed as the image stage hashes an evaluation image no split draws
-(``perceptual_hash_of``: a 1/8 decode). Its copies are made the way the web and the hubs
-make them (each saved as a JPEG at quality 90, then hashed as a training image is: the
-image stage's full decode, ``prepare_shard_image(perceptual=True)``):
+(``perceptual_hash_of``: a reduced decode, at least 64 px a side). Its copies are made the
+way the web and the hubs make them (each saved as a JPEG at quality 90, then hashed as a
+training image is: the image stage's full decode, ``prepare_shard_image(perceptual=True)``):
 
 * resized to 50 % and 25 % (bicubic);
 * re-encoded at JPEG quality 30, 50, 70 and 95 (the copy itself at that quality);
@@ -94,10 +94,7 @@ def _boxed(aspect: float) -> Callable[[Image.Image, random.Random], Image.Image]
     def boxed(im: Image.Image, rng: random.Random) -> Image.Image:
         w, h = im.size
         a = aspect if w >= h else 1 / aspect
-        if w / h < a:
-            size = (round(h * a), h)
-        else:
-            size = (w, round(w / a))
+        size = (round(h * a), h) if w / h < a else (w, round(w / a))
         canvas = Image.new("RGB", size, (0, 0, 0))
         canvas.paste(im, ((size[0] - w) // 2, (size[1] - h) // 2))
         return canvas
@@ -113,10 +110,14 @@ def _resized(share: float) -> Callable[[Image.Image, random.Random], Image.Image
     return resized
 
 
+def _requality(quality: int) -> Callable[[Image.Image, random.Random], bytes]:
+    return lambda im, rng: _jpeg(im, quality)
+
+
 KINDS: dict[str, Callable[[Image.Image, random.Random], Image.Image | bytes]] = {
     "resize 50%": _resized(0.5),
     "resize 25%": _resized(0.25),
-    **{f"JPEG q{q}": (lambda q: lambda im, rng: _jpeg(im, q))(q) for q in (30, 50, 70, 95)},
+    **{f"JPEG q{q}": _requality(q) for q in (30, 50, 70, 95)},
     "crop 2%": _crop(0.02),
     "crop 5%": _crop(0.05),
     "crop 10%": _crop(0.10),
@@ -143,7 +144,7 @@ def training_hash(data: bytes, transform: ImageTransform) -> int:
 
 
 def evaluation_hash(data: bytes) -> int:
-    """An evaluation image's hash when no split draws it: the hash-only 1/8 decode."""
+    """An evaluation image's hash when no split draws it: the hash-only reduced decode."""
     return perceptual_hash_of(data, scanned=_scanned(data), max_pixels=MAX_PIXELS)
 
 
@@ -170,9 +171,9 @@ def false_matches(hashes: list[int]) -> tuple[int, dict[int, int], int]:
     return len(d), {t: int((d <= t).sum()) for t in DISTANCES}, int(d.min())
 
 
-def _cpu(f: Callable[[], object]) -> float:
+def _cpu(f: Callable[..., object], *args: object) -> float:
     t = time.process_time()
-    f()
+    f(*args)
     return time.process_time() - t
 
 
@@ -193,11 +194,11 @@ def stage_cost(photos: list[bytes], transform: ImageTransform, rounds: int) -> t
         a = b = 0.0
         for data, info in zip(photos, scanned, strict=True):
             if r % 2:
-                b += _cpu(lambda: one(data, info, True))
-                a += _cpu(lambda: one(data, info, False))
+                b += _cpu(one, data, info, True)
+                a += _cpu(one, data, info, False)
             else:
-                a += _cpu(lambda: one(data, info, False))
-                b += _cpu(lambda: one(data, info, True))
+                a += _cpu(one, data, info, False)
+                b += _cpu(one, data, info, True)
         base.append(a)
         with_hash.append(b)
     a, b = statistics.median(base), statistics.median(with_hash)
@@ -249,7 +250,7 @@ def main(argv: list[str] | None = None) -> int:
     result["recall"] = table
 
     for name, hashes in (
-        ("evaluation hashes (1/8 decode)", [evaluation_hash(d) for d in photos]),
+        ("evaluation hashes (reduced decode)", [evaluation_hash(d) for d in photos]),
         ("training hashes (full decode)", [training_hash(d, default) for d in photos]),
     ):
         pairs, within, smallest = false_matches(hashes)
@@ -262,7 +263,10 @@ def main(argv: list[str] | None = None) -> int:
 
     for label, transform in (
         ("passthrough, verify full (defaults)", default),
-        ("reencode max_side 512", ImageTransform.from_spec(ImagesSpec(mode="reencode", max_side=512))),
+        (
+            "reencode max_side 512",
+            ImageTransform.from_spec(ImagesSpec(mode="reencode", max_side=512)),
+        ),
     ):
         per_image, ratio = stage_cost(photos[: max(40, len(photos) // 4)], transform, args.rounds)
         print(

@@ -1,5 +1,6 @@
-"""The perceptual hash (near-copies stay near, a mirror does not, a letter-box is seen
-through) and the multi-index Hamming search (exactly the brute-force pairs)."""
+"""The perceptual hash (near-copies stay near, a mirror does not) and the multi-index
+Hamming search (exactly the brute-force pairs). Letter-boxed copies are measured, not
+promised: benchmarks/bench_near_duplicates.py."""
 
 from __future__ import annotations
 
@@ -78,14 +79,6 @@ def test_near_copies_are_within_the_default_distance(photos: list[Image.Image], 
         assert hamming(phash(im), phash(_reloaded(copy(im)))) <= D
 
 
-def test_a_letter_boxed_copy_hashes_its_picture(photos: list[Image.Image]) -> None:
-    for im in photos:
-        side = max(im.size)
-        boxed = Image.new("RGB", (side, side), (0, 0, 0))
-        boxed.paste(im, ((side - im.width) // 2, (side - im.height) // 2))
-        assert hamming(phash(im), phash(_reloaded(boxed))) <= D
-
-
 def test_a_mirrored_copy_is_not_a_near_copy(photos: list[Image.Image]) -> None:
     """Left and right change meaning for grounding: the hash is not flip-invariant."""
     for im in photos:
@@ -100,7 +93,7 @@ def test_distinct_photos_are_far_apart(photos: list[Image.Image]) -> None:
 
 def test_the_stage_decode_and_the_hash_only_decode_agree(photos: list[Image.Image]) -> None:
     """A stored image's hash comes from the stage's full decode, an evaluation image no
-    split draws from a 1/8 decode: the same photo gets nearly the same bits."""
+    split draws from a reduced decode: the same photo gets nearly the same bits."""
     transform = ImageTransform(
         mode="passthrough", max_side=None, quality=90, verify="full", codec="pillow"
     )

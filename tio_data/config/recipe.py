@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any, ClassVar, Literal, TypeVar
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 from yaml.nodes import MappingNode, Node, ScalarNode, SequenceNode
 
 from tio_data.core.image_ids import ImageIdError, parse_global_id
@@ -328,6 +328,12 @@ class LeakageSpec(_Strict):
         description="Hamming distance (bits of 64) at or below which two images are "
         "near-copies; measured in the README's table",
     )
+
+    @field_validator("near_duplicates", mode="before")
+    @classmethod
+    def _yaml_off(cls, value: object) -> object:
+        """YAML 1.1 reads a bare ``off`` as the boolean false: that is what it means."""
+        return "off" if value is False else value
 
 
 class Recipe(_Strict):

@@ -58,7 +58,7 @@ import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from tio_data.core.boxes import orient_box, oriented_size
-from tio_data.core.perceptual_hash import phash
+from tio_data.core.perceptual_hash import DECODE_SIDE, phash
 from tio_data.io import jpeg_codec
 from tio_data.io.files import tmp_path
 from tio_data.io.safe_io import FileTooLargeError, NotRegularFileError, read_regular
@@ -876,7 +876,7 @@ def prepare_shard_image(
 
     ``perceptual``: also the image's :func:`tio_data.core.perceptual_hash.phash`, from the
     pixels this decode gives (the stored image's when it is resized); only ``verify:
-    header`` then decodes what it would not (at 1/8 scale, for the hash alone).
+    header`` then decodes what it would not (reduced, for the hash alone).
     """
     viewed = scanned.oriented_size
     target = fitted_size(*viewed, transform.max_side) if transform.mode == "reencode" else viewed
@@ -901,7 +901,8 @@ def _verified_as_is(
         _check_pixels(scanned.width, scanned.height, max_pixels)
         return _stored_as_is(data, scanned)
     reduce = 1 if verify == "full" else dct_reduction(scanned.width, scanned.height, 1, 1)
-    if verify == "header":  # the hash alone asks for pixels: a 1/8 decode, no verdict
+    if verify == "header":  # the hash alone asks for pixels: a reduced decode, no verdict
+        reduce = _hash_reduction(scanned)
         _check_pixels(scanned.width, scanned.height, max_pixels)
         try:
             with _decoded(data, max_pixels, reduce=reduce, sha256=scanned.sha256) as (im, _):
@@ -917,10 +918,10 @@ def _verified_as_is(
 
 def perceptual_hash_of(data: bytes, *, scanned: ImageInfo, max_pixels: int) -> int:
     """The :func:`~tio_data.core.perceptual_hash.phash` of an image that is not stored
-    (an evaluation image no output split draws): one decode, at 1/8 scale for a JPEG,
+    (an evaluation image no output split draws): one decode, reduced for a JPEG (DECODE_SIDE),
     in the viewed frame, converted as a stored image would be. :class:`ImageError` for bad
     data, as :func:`prepare_shard_image`."""
-    reduce = dct_reduction(scanned.width, scanned.height, 1, 1) if scanned.format == "JPEG" else 1
+    reduce = _hash_reduction(scanned) if scanned.format == "JPEG" else 1
     with _decoded(data, max_pixels, reduce=reduce, sha256=scanned.sha256) as (im, info):
         _check_scanned(info, scanned)
         if im.mode in _PASSTHROUGH_MODES:
@@ -928,6 +929,13 @@ def perceptual_hash_of(data: bytes, *, scanned: ImageInfo, max_pixels: int) -> i
         else:
             view = _to_rgb8(_oriented(im, info.orientation), data, info)
         return phash(view)
+
+
+def _hash_reduction(scanned: ImageInfo) -> int:
+    """The DCT scale of a decode for the hash alone: at least ``DECODE_SIDE`` pixels a side
+    (or the image's own size)."""
+    w, h = scanned.width, scanned.height
+    return dct_reduction(w, h, min(w, DECODE_SIDE), min(h, DECODE_SIDE))
 
 
 def _transformed(

@@ -13,8 +13,9 @@ It is deliberately **not** flip-invariant: a horizontal flip negates every coeff
 odd horizontal frequency, about half the bits change, and for grounding a mirrored photo is
 another sample (left and right swap meaning).
 
-Uniform borders are trimmed before hashing (:func:`_trimmed`): a letter-boxed copy then
-hashes its picture, not its bars.
+Nothing is trimmed: cutting uniform borders (to see through letter-boxing) made the hash
+unstable on images with a plain background, where JPEG ringing moves the border by a few
+pixels between copies (measured: distances of 12-16 instead of 0-2 on the demo's images).
 
 :class:`HammingIndex` is multi-index hashing (Norouzi et al. 2012): the 64 bits are cut
 into ``d + 1`` bands; two hashes within Hamming distance ``d`` agree exactly on at least
@@ -23,7 +24,7 @@ one band (pigeonhole), so only the pairs sharing a band value are compared, neve
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from functools import cache
 
@@ -34,9 +35,10 @@ HASH_BITS = 64
 _SIDE = 32  # the gray image the DCT sees is an area average to 32 x 32
 _LOW = 8  # the lowest 8 x 8 frequencies make the 64 bits
 _SAMPLE = 128  # a larger decode is point-sampled to at most this many pixels a side first
-_BORDER_RANGE = 10  # 8-bit levels: a row or column this flat (max - min) is a border
-_BORDER_STEP = 12  # ... and within this of the outermost line's mean
-_MAX_TRIM = 0.34  # at most this share of a side is trimmed from each end
+DECODE_SIDE = 64
+"""Pixels a side a decode for the hash alone needs at least (a JPEG's DCT scale is chosen
+by it): 1/4 of a COCO photo, 1/8 of an OpenImages one; at 1/8 a COCO photo (80 x 60) or a
+small image gave hashes a few bits further from its full decode's."""
 
 
 @cache
@@ -79,61 +81,6 @@ def sampled_gray(im: Image.Image) -> np.ndarray:
     return np.asarray(im, dtype=np.float32)
 
 
-class _EdgeStarts(dict):
-    """(width, height) -> where each of the 4 edges starts in their concatenation."""
-
-    def __missing__(self, key: tuple[int, int]) -> np.ndarray:
-        w, h = key
-        self[key] = value = np.array([0, w, 2 * w, 2 * w + h])
-        return value
-
-
-_EDGE_STARTS = _EdgeStarts()
-
-
-def _trimmed(gray: np.ndarray) -> np.ndarray:
-    """``gray`` without uniform bars (letter- or pillar-boxing) at its edges."""
-    h, w = gray.shape
-    edges = np.concatenate((gray[0], gray[-1], gray[:, 0], gray[:, -1]))
-    ranges = np.maximum.reduceat(edges, _EDGE_STARTS[w, h]) - np.minimum.reduceat(
-        edges, _EDGE_STARTS[w, h]
-    )
-    if ranges.min() > _BORDER_RANGE:
-        return gray  # no edge is flat: no border (the common case, two reductions)
-    top, bottom = _kept(h, lambda i: gray[i])
-    left, right = _kept(w, lambda i: gray[:, i])
-    if (top, bottom, left, right) == (0, h, 0, w) or bottom - top < 8 or right - left < 8:
-        return gray
-    return gray[top:bottom, left:right]
-
-
-def _kept(n: int, line: Callable[[int], np.ndarray]) -> tuple[int, int]:
-    """(first, stop) of the lines (rows or columns, ``line(i)``) that are not a border: a
-    border is a run of flat lines from an edge, each within :data:`_BORDER_STEP` of the
-    outermost one's mean, at most :data:`_MAX_TRIM` of the side."""
-    limit = int(n * _MAX_TRIM)
-
-    def flat(i: int, ref: float) -> bool:
-        v = line(i)
-        return (
-            float(v.max() - v.min()) <= _BORDER_RANGE and abs(float(v.mean()) - ref) <= _BORDER_STEP
-        )
-
-    start, stop = 0, n
-    ref = float(line(0).mean())
-    while start < limit and flat(start, ref):
-        start += 1
-    ref = float(line(n - 1).mean())
-    while n - stop < limit and flat(stop - 1, ref):
-        stop -= 1
-    # the line where bar and picture meet is a blend of both: drop it too
-    if start:
-        start = min(start + 1, limit)
-    if stop < n:
-        stop = max(stop - 1, n - limit)
-    return start, stop
-
-
 def phash(im: Image.Image) -> int:
     """The 64-bit perceptual hash of ``im`` (any mode Pillow converts to ``L``), as an
     unsigned int: bit 63 is the DC coefficient, then row by row (vertical frequency major)."""
@@ -142,7 +89,6 @@ def phash(im: Image.Image) -> int:
 
 def gray_phash(gray: np.ndarray) -> int:
     """:func:`phash` of gray pixels (height x width, 0..255)."""
-    gray = _trimmed(gray)
     left, right = _projections(*gray.shape)
     low = (left @ gray @ right).ravel()
     middle = np.partition(low, (31, 32))
