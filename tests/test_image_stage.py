@@ -82,7 +82,9 @@ def test_images_of_records_no_split_draws_are_not_decoded(
     demo_sources: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """GuessWhat?! kept only for its evaluation images (no output split draws from it)
-    costs no decode: the stage's work is the pools' images, here InViG's alone."""
+    costs no stored image: the stage's work is the pools' images, here InViG's alone, and
+    GuessWhat?!'s evaluation images are decoded (reduced) only for the near-copy check's
+    hash, never stored (``hash_only``)."""
     remove = "    remove:\n      - {source: guesswhat}\n"
     recipe = _recipe(
         tmp_path,
@@ -103,12 +105,17 @@ def test_images_of_records_no_split_draws_are_not_decoded(
     m = run_build(recipe, demo_sources, out, progress=False, keep_work=True).manifest
     assert m["sources"]["guesswhat"]["used"] == 0
     import pyarrow as pa
+    import pyarrow.compute
 
     with pa.memory_map(str(out / ".work" / "prepared" / "wanted.arrow")) as mm:
         wanted = pa.ipc.open_file(mm).read_all()
-    paths = wanted.column("image_path").to_pylist()
+    stored = wanted.filter(pa.compute.invert(wanted.column("hash_only")))
+    paths = stored.column("image_path").to_pylist()
     assert paths and all(p.startswith("openimages/") for p in paths if p)
-    assert len(calls) == len(set(calls)) == wanted.num_rows
+    assert len(calls) == len(set(calls)) == stored.num_rows
+    only = wanted.filter(wanted.column("hash_only")).column("image_path").to_pylist()
+    assert only and all(p.startswith("coco/") for p in only)  # GuessWhat?!'s val/test photos
+    assert m["images"]["distinct"] == stored.num_rows  # the manifest counts stored work only
 
 
 def test_image_order_keeps_an_image_in_one_shard(demo_sources: Path, tmp_path: Path) -> None:

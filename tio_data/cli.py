@@ -788,13 +788,23 @@ def inspect_build(
             help="With --sheet: the split (default: train, else the first with the task)."
         ),
     ] = None,
+    sources: Annotated[
+        Path | None,
+        typer.Option(
+            help="The build's sources folder: the near-copy pairs are shown with their "
+            "pictures (read from it; neither image need be in the build)."
+        ),
+    ] = None,
 ) -> None:
     """Write a self-contained HTML report of a build (one file, images inline, nothing
     external): per split and task the first samples with their target box drawn and their
     texts; samples per source/task, token lengths against TiO's 240/320 limits, box area
-    and aspect, images per source; rejects by reason with examples; the accounting.
+    and aspect, images per source; rejects by reason with examples; the accounting; the
+    closest near-copies of evaluation images, side by side (with --sources).
 
     Example: tio-data inspect demo/out --html demo/report.html --per-task 8
+
+    Example: tio-data inspect demo/out --sources demo/sources
 
     Example: tio-data inspect demo/out --sheet demo/grounding.png --task invig_grounding
     """
@@ -807,7 +817,7 @@ def inspect_build(
         print_error("--sheet needs --task (the task to show)")
         raise typer.Exit(2)
     if sheet is None or html is not None:
-        r = _run(lambda: write_report(out, html, per_task=per_task))
+        r = _run(lambda: write_report(out, html, per_task=per_task, sources=sources))
         console.print(
             f"wrote {r.path} ({r.bytes / 1e6:.1f} MB; {r.shown} samples in {r.groups} "
             "split/task grids)",

@@ -46,6 +46,7 @@ from tio_data.outputs.build_folder import (
     read_member,
 )
 from tio_data.outputs.shard_reader import GroupedShardError, expand_groups
+from tio_data.tools.inspect_near import near_copies_section
 from tio_data.tools.inspect_plots import (
     AREA_LOG10,
     ASPECT_LOG2,
@@ -635,6 +636,7 @@ figure.sample img{display:block;margin:0 auto;max-width:256px;max-height:256px}
 .label{font-size:.7rem;color:#888;margin-top:.3rem;text-transform:uppercase}
 pre{white-space:pre-wrap;word-break:break-word;font-size:.75rem;margin:0;max-height:12rem;overflow:auto;background:#f4f4f4;padding:.2rem}
 nav a{margin-right:.8rem}
+td.near img{display:block;max-width:192px;max-height:192px}
 """
 
 
@@ -644,8 +646,10 @@ def render_report(
     dist: Distributions,
     shown: Mapping[tuple[str, str], list[ShownSample]],
     reasons: Sequence[RejectReason],
+    sources: Path | None = None,
 ) -> str:
-    """The report's HTML: one string, nothing external."""
+    """The report's HTML: one string, nothing external. ``sources``: the sources folder,
+    to show the near-copy pairs' pictures."""
     splits = split_order(manifest)
     recipe = manifest.get("recipe", {})
     name = recipe.get("name", "?")
@@ -665,6 +669,7 @@ def render_report(
             ("lengths", "lengths"),
             ("boxes", "boxes"),
             ("rejects", "rejects"),
+            ("near", "near-copies"),
             ("samples", "samples"),
         )
     )
@@ -677,6 +682,8 @@ def render_report(
         f"{_lengths_section(dist)}"
         f'<h2 id="boxes">Target boxes</h2>{_boxes_section(dist)}'
         f'<h2 id="rejects">Rejects by reason</h2>{_rejects_section(reasons)}'
+        f'<h2 id="near">Near-copies of evaluation images</h2>'
+        f"{near_copies_section(manifest, sources)}"
         f'<h2 id="samples">Samples (target box in yellow)</h2>{_grids_section(shown, manifest)}'
     )
     return (
@@ -695,15 +702,20 @@ def default_report_path(out: Path) -> Path:
 
 
 def write_report(
-    out: Path, html_path: Path | None = None, *, per_task: int = DEFAULT_PER_TASK
+    out: Path,
+    html_path: Path | None = None,
+    *,
+    per_task: int = DEFAULT_PER_TASK,
+    sources: Path | None = None,
 ) -> ReportResult:
-    """Write the HTML report of the build in ``out`` (default :func:`default_report_path`)."""
+    """Write the HTML report of the build in ``out`` (default :func:`default_report_path`);
+    ``sources``: the build's sources folder, for the near-copy pairs' pictures."""
     if per_task < 1:
         raise InspectError(f"per_task must be at least 1, got {per_task}")
     manifest = load_manifest(out)
     dist = read_distributions(out, manifest)
     shown = read_samples(out, manifest, per_task)
-    page = render_report(out, manifest, dist, shown, reject_examples(out, manifest))
+    page = render_report(out, manifest, dist, shown, reject_examples(out, manifest), sources)
     path = html_path or default_report_path(out)
     atomic_write_text(path, page)
     return ReportResult(
