@@ -21,6 +21,7 @@ from PIL import Image
 from tio_data.config.recipe import NEAR_DUPLICATE_DISTANCE
 from tio_data.core.perceptual_hash import hamming, phash
 from tio_data.pipeline import run_build
+from tio_data.tools.inspect_report import write_report
 from tio_data.tools.validate import validate_build
 
 pytestmark = pytest.mark.slow  # builds, runs or servers: not in scripts/test.sh --quick
@@ -214,6 +215,15 @@ def test_planted_near_copies_leave_training_and_nothing_else_does(
     ids = _train_ids(out, m)
     for planted_id in (f"coco.{LLAVA_ID}", f"coco.{VISDIAL_ID}", f"openimages.{OI_ID}"):
         assert planted_id not in ids
+    # the report shows the pairs side by side, pictures read from the sources
+    page = write_report(out, tmp_path / "report.html", sources=tree).path.read_text()
+    section = page.split('id="near"')[1].split('id="samples"')[0]
+    assert section.count("<tr>") == 1 + 4  # the header and the four pairs
+    assert section.count("data:image/jpeg;base64,") == 8
+    for p in pairs:
+        assert p["train"]["path"] in section and p["evaluation"]["path"] in section
+    bare = write_report(out, tmp_path / "bare.html").path.read_text()
+    assert "--sources DIR" in bare.split('id="near"')[1].split('id="samples"')[0]
     # the mirrored copy stays drawable: one more llava record used or not drawn
     now, then = (
         m["sources"]["llava_conversation_58k"],
