@@ -178,9 +178,10 @@ def _cpu(f: Callable[..., object], *args: object) -> float:
 
 
 def stage_cost(photos: list[bytes], transform: ImageTransform, rounds: int) -> tuple[float, float]:
-    """(seconds per image without the hash, ratio with it): the image stage's per-image work
-    (sha256 of the bytes, ``prepare_shard_image``), the two variants back to back per image,
-    the median over rounds of the totals."""
+    """(CPU seconds per image without the hash, ratio with it): the image stage's per-image
+    work (sha256 of the bytes, ``prepare_shard_image``), without and with ``perceptual``
+    back to back on each image ``rounds`` times, each image's fastest run of either kept
+    (other processes only ever add time: the minimum is the least disturbed)."""
     scanned = [_scanned(d) for d in photos]
 
     def one(data: bytes, info: ImageInfo, perceptual: bool) -> None:
@@ -189,20 +190,16 @@ def stage_cost(photos: list[bytes], transform: ImageTransform, rounds: int) -> t
             data, scanned=info, transform=transform, max_pixels=MAX_PIXELS, perceptual=perceptual
         )
 
-    base, with_hash = [], []
-    for r in range(rounds):
-        a = b = 0.0
-        for data, info in zip(photos, scanned, strict=True):
-            if r % 2:
-                b += _cpu(one, data, info, True)
-                a += _cpu(one, data, info, False)
-            else:
-                a += _cpu(one, data, info, False)
-                b += _cpu(one, data, info, True)
-        base.append(a)
-        with_hash.append(b)
-    a, b = statistics.median(base), statistics.median(with_hash)
-    return a / len(photos), b / a
+    base = with_hash = 0.0
+    for data, info in zip(photos, scanned, strict=True):
+        a, b = [], []
+        for r in range(rounds):
+            order = (False, True) if r % 2 else (True, False)
+            for perceptual in order:
+                (b if perceptual else a).append(_cpu(one, data, info, perceptual))
+        base += min(a)
+        with_hash += min(b)
+    return base / len(photos), with_hash / base
 
 
 def index_time(n_train: int, n_eval: int, distance: int, seed: int) -> tuple[float, int]:
@@ -224,7 +221,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--coco", type=int, default=400, help="photos of the COCO set")
     parser.add_argument("--openimages", type=int, default=150, help="photos of the OpenImages set")
-    parser.add_argument("--rounds", type=int, default=5, help="rounds of the cost measurement")
+    parser.add_argument("--rounds", type=int, default=9, help="runs per image, cost measurement")
+    parser.add_argument("--only-cost", action="store_true", help="measure the cost alone")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--index-train", type=int, default=135_000)
     parser.add_argument("--index-eval", type=int, default=30_000)
@@ -237,6 +235,25 @@ def main(argv: list[str] | None = None) -> int:
     default = ImageTransform.from_spec(ImagesSpec())
     result: dict[str, object] = {"photos": len(photos)}
 
+    costs = (
+        ("passthrough, verify full (defaults)", default),
+        (
+            "reencode max_side 512",
+            ImageTransform.from_spec(ImagesSpec(mode="reencode", max_side=512)),
+        ),
+    )
+    if args.only_cost:
+        for label, transform in costs:
+            for family, part in (
+                ("COCO", photos[: args.coco]),
+                ("OpenImages", photos[args.coco :]),
+            ):
+                per_image, ratio = stage_cost(part, transform, args.rounds)
+                print(
+                    f"image stage, {label}, {family}: {1e3 * per_image:.2f} ms per image; "
+                    f"with the hash {ratio:.3f}x"
+                )
+        return 0
     distances = recall(photos, default, args.seed)
     print(f"recall on {len(photos)} photos ({args.coco} COCO, {args.openimages} OpenImages)")
     print("| copy | " + " | ".join(f"d <= {t}" for t in DISTANCES) + " | median | max |")
@@ -261,13 +278,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         result[f"false_matches {name}"] = {"pairs": pairs, "within": within, "min": smallest}
 
-    for label, transform in (
-        ("passthrough, verify full (defaults)", default),
-        (
-            "reencode max_side 512",
-            ImageTransform.from_spec(ImagesSpec(mode="reencode", max_side=512)),
-        ),
-    ):
+    for label, transform in costs:
         per_image, ratio = stage_cost(photos[: max(40, len(photos) // 4)], transform, args.rounds)
         print(
             f"image stage, {label}: {1e3 * per_image:.2f} ms per image; with the hash "

@@ -50,7 +50,7 @@ import zlib
 from collections import Counter, OrderedDict
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Generic, Literal, Protocol, TypeVar
 
@@ -650,7 +650,7 @@ def to_shard_jpeg(data: bytes, *, max_pixels: int, verified: ImageInfo | None = 
     )
 
 
-def _stored_as_is(data: bytes, info: ImageInfo) -> ShardImage:
+def _stored_as_is(data: bytes, info: ImageInfo, phash: int | None = None) -> ShardImage:
     """A passthrough JPEG's own bytes (orientation 1: its stored frame is the viewed one)."""
     return ShardImage(
         jpeg=data,
@@ -663,6 +663,7 @@ def _stored_as_is(data: bytes, info: ImageInfo) -> ShardImage:
         orientation=info.orientation,
         source_width=info.width,
         source_height=info.height,
+        phash=phash,
     )
 
 
@@ -909,11 +910,11 @@ def _verified_as_is(
                 hashed = phash(im)
         except ImageError:
             hashed = None  # header: a corrupt image is stored anyway, only without a hash
-        return replace(_stored_as_is(data, scanned), phash=hashed)
+        return _stored_as_is(data, scanned, hashed)
     with _decoded(data, max_pixels, reduce=reduce, sha256=scanned.sha256) as (im, info):
         _check_scanned(info, scanned)
         hashed = phash(im) if perceptual else None
-    return replace(_stored_as_is(data, info), phash=hashed)
+    return _stored_as_is(data, info, hashed)
 
 
 def perceptual_hash_of(data: bytes, *, scanned: ImageInfo, max_pixels: int) -> int:
@@ -956,8 +957,8 @@ def _transformed(
             reduce = 1  # not scaled (another format, or Pillow declined)
         rgb = _to_rgb8(_oriented(im, info.orientation), data, info)
     rgb = _resized(rgb, target, _covered(scanned, reduce))
-    out = _converted(jpeg_codec.encode(codec, rgb, quality), scanned, rgb)
-    return replace(out, phash=phash(rgb)) if perceptual else out
+    hashed = phash(rgb) if perceptual else None
+    return _converted(jpeg_codec.encode(codec, rgb, quality), scanned, rgb, hashed)
 
 
 def _codec_transformed(
@@ -981,8 +982,9 @@ def _codec_transformed(
         return None
     rgb = _oriented(Image.fromarray(pixels), scanned.orientation)
     rgb = _resized(rgb, target, _covered(scanned, reduce))
-    out = _converted(jpeg_codec.encode(transform.codec, rgb, transform.quality), scanned, rgb)
-    return replace(out, phash=phash(rgb)) if perceptual else out
+    hashed = phash(rgb) if perceptual else None
+    jpeg = jpeg_codec.encode(transform.codec, rgb, transform.quality)
+    return _converted(jpeg, scanned, rgb, hashed)
 
 
 def _reduction(scanned: ImageInfo, target: tuple[int, int]) -> int:
@@ -1017,7 +1019,9 @@ def _resized(
     return out
 
 
-def _converted(jpeg: bytes, scanned: ImageInfo, rgb: Image.Image) -> ShardImage:
+def _converted(
+    jpeg: bytes, scanned: ImageInfo, rgb: Image.Image, phash: int | None = None
+) -> ShardImage:
     viewed = scanned.oriented_size
     return ShardImage(
         jpeg=jpeg,
@@ -1030,6 +1034,7 @@ def _converted(jpeg: bytes, scanned: ImageInfo, rgb: Image.Image) -> ShardImage:
         orientation=scanned.orientation,
         source_width=viewed[0],
         source_height=viewed[1],
+        phash=phash,
     )
 
 

@@ -91,8 +91,8 @@ def gray_phash(gray: np.ndarray) -> int:
     """:func:`phash` of gray pixels (height x width, 0..255)."""
     left, right = _projections(*gray.shape)
     low = (left @ gray @ right).ravel()
-    middle = np.partition(low, (31, 32))
-    bits = low > (middle[31] + middle[32]) / 2  # the median of 64 values
+    middle = np.sort(low)[31:33]  # (np.partition and np.median cost more at 64 values)
+    bits = low > (middle[0] + middle[1]) / 2  # the median of the 64 values
     return int.from_bytes(np.packbits(bits).tobytes(), "big")
 
 
