@@ -10,7 +10,9 @@ repetition a draw of its own (its own style and turn, its own key).
 Evaluation images (what the training split must not contain) are every image referenced
 by a record of an evaluation split of any source, accepted or rejected, plus the user's
 list: by global id, and by the sha256 of the image bytes, so the same photo under another
-name is excluded too.
+name is excluded too; and, unless ``leakage.near_duplicates`` says otherwise, as a near-copy
+(re-encoded, resized, lightly cropped: :mod:`tio_data.pipeline.near_duplicates`), which
+leaves the training pools with the refused images, before ``n`` is taken.
 
 Every random choice is a hash of ``(seed, purpose, split, source, task, record uid)``
 rather than a draw from one stream, so a record's fate does not change when other
