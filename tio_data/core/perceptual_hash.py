@@ -48,49 +48,30 @@ def _dct_rows() -> np.ndarray:
     k = np.arange(_LOW)[:, None]
     m = np.cos(np.pi * (2 * n + 1) * k / (2 * _SIDE)) * np.sqrt(2.0 / _SIDE)
     m[0] /= np.sqrt(2.0)
-    return m
+    return m.astype(np.float32)
 
 
-def _area(n_in: int) -> np.ndarray:
-    """(:data:`_SIDE`, n_in): the weights of an area average of n_in pixels to _SIDE."""
-    edges = np.arange(_SIDE + 1) * (n_in / _SIDE)
-    lo, hi = edges[:-1, None], edges[1:, None]
-    px = np.arange(n_in)[None, :]
-    overlap = np.clip(np.minimum(hi, px + 1) - np.maximum(lo, px), 0.0, None)
-    return overlap / (n_in / _SIDE)
-
-
-@cache
-def _projections(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
-    """(8 x height, width x 8): the area average to 32 x 32 and the low DCT in one product."""
-    d = _dct_rows()
-    return (d @ _area(height)).astype(np.float32), (d @ _area(width)).T.astype(np.float32)
-
-
-def sampled_gray(im: Image.Image) -> np.ndarray:
-    """The pixels the hash reads: ``im`` point-sampled (Pillow's nearest) to at most
-    :data:`_SAMPLE` pixels a side, in gray (``L``), as float32. Point samples, not an area
-    average of every pixel: averaging a full-size decode would cost a fifth of the decode
-    (measured), sampling costs a few percent, and the 32 x 32 area average after it smooths
-    what sampling adds."""
+def sampled_gray(im: Image.Image) -> Image.Image:
+    """The pixels the DCT reads: ``im`` point-sampled (Pillow's nearest) to at most
+    :data:`_SAMPLE` pixels a side, in gray (``L``), area-averaged (Pillow's box filter) to
+    32 x 32. Point samples first, not an area average of every pixel: averaging a
+    full-size decode would cost a fifth of the decode (measured), sampling a few percent,
+    and the box filter after it smooths what sampling adds."""
     w, h = im.size
     if w > _SAMPLE or h > _SAMPLE:
         im = im.resize((min(w, _SAMPLE), min(h, _SAMPLE)), Image.Resampling.NEAREST)
     if im.mode != "L":
         im = im.convert("L")
-    return np.asarray(im, dtype=np.float32)
+    return im.resize((_SIDE, _SIDE), Image.Resampling.BOX)
 
 
 def phash(im: Image.Image) -> int:
     """The 64-bit perceptual hash of ``im`` (any mode Pillow converts to ``L``), as an
     unsigned int: bit 63 is the DC coefficient, then row by row (vertical frequency major)."""
-    return gray_phash(sampled_gray(im))
-
-
-def gray_phash(gray: np.ndarray) -> int:
-    """:func:`phash` of gray pixels (height x width, 0..255)."""
-    left, right = _projections(*gray.shape)
-    low = (left @ gray @ right).ravel()
+    small = sampled_gray(im)
+    pixels = np.frombuffer(small.tobytes(), np.uint8).reshape(_SIDE, _SIDE).astype(np.float32)
+    d = _dct_rows()
+    low = (d @ pixels @ d.T).ravel()
     middle = np.sort(low)[31:33]  # (np.partition and np.median cost more at 64 values)
     bits = low > (middle[0] + middle[1]) / 2  # the median of the 64 values
     return int.from_bytes(np.packbits(bits).tobytes(), "big")
