@@ -64,7 +64,8 @@ def _first_rows(a: Analysis, rows: dict[str, np.ndarray]) -> dict[str, tuple[str
         r = rows[source]
         shas = a.scanned[source].column("image_sha256").take(pa.array(r)).to_pylist()
         for sha, i in zip(shas, r.tolist(), strict=True):
-            first.setdefault(sha, (source, i))
+            if sha is not None:  # a record without image bytes has nothing to compare
+                first.setdefault(sha, (source, i))
     return first
 
 
