@@ -173,3 +173,36 @@ def test_the_index_finds_exactly_the_brute_force_pairs(
 def test_an_empty_index_or_query_finds_nothing() -> None:
     assert HammingIndex(np.array([], dtype=np.uint64), 8).search(np.array([1], np.uint64)) == []
     assert HammingIndex(np.array([1], dtype=np.uint64), 8).search(np.array([], np.uint64)) == []
+
+
+@pytest.mark.parametrize(
+    ("text", "mode", "distance"),
+    [
+        ("", "exclude", D),
+        ("leakage: {near_duplicates: off}\n", "off", D),  # YAML 1.1 reads off as false
+        ("leakage: {near_duplicates: report, max_distance: 6}\n", "report", 6),
+        ("leakage: {max_distance: 10}\n", "exclude", 10),  # fields given replace the base's
+    ],
+)
+def test_the_recipe_leakage_key(tmp_path, text: str, mode: str, distance: int) -> None:
+    from pathlib import Path
+
+    from tio_data.config.recipe import load_recipe
+
+    ivg = Path(__file__).resolve().parents[1] / "recipes" / "ivg.yaml"
+    path = tmp_path / "r.yaml"
+    path.write_text(f"version: 1\nextends: {ivg}\nname: r\n{text}")
+    leakage = load_recipe(path).leakage
+    assert (leakage.near_duplicates, leakage.max_distance) == (mode, distance)
+
+
+def test_a_distance_beyond_16_bits_is_refused(tmp_path) -> None:
+    from pathlib import Path
+
+    from tio_data.config.recipe import RecipeError, load_recipe
+
+    ivg = Path(__file__).resolve().parents[1] / "recipes" / "ivg.yaml"
+    path = tmp_path / "r.yaml"
+    path.write_text(f"version: 1\nextends: {ivg}\nname: r\nleakage: {{max_distance: 20}}\n")
+    with pytest.raises(RecipeError, match="max_distance"):
+        load_recipe(path)
