@@ -244,7 +244,13 @@ def assert_plan_is_the_build(recipe_path: Path, sources: Path, tmp_path: Path) -
         assert read_in_files == info.read
     assert [e.model_dump() for e in report.mixing] == m["mixing"]
     exclusion = {k: v for k, v in m["exclusion"].items() if k not in ("file", "file_sha256")}
-    assert report.exclusion.model_dump() == exclusion
+    # the header-only plan decodes no image, so it cannot look for near-copies: its counts
+    # are the build's when the build found none, as on the demo trees
+    near = exclusion.pop("near_duplicates")
+    assert near is None or near["pairs"] == 0
+    planned_exclusion = report.exclusion.model_dump()
+    assert planned_exclusion.pop("near_duplicates") is None
+    assert planned_exclusion == exclusion
     return report
 
 

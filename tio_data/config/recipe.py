@@ -303,10 +303,11 @@ class ExistenceSpec(_Strict):
         return self
 
 
-NEAR_DUPLICATE_DISTANCE = 8
+NEAR_DUPLICATE_DISTANCE = 6
 """The default ``leakage.max_distance``: chosen from ``benchmarks/bench_near_duplicates.py``
-(README, "Leakage"): every resized, re-encoded, brightened, gray and letter-boxed copy and
-most 5 % crops within it, no pair of distinct photos."""
+(README, "Leakage"): nearly every resized, re-encoded, brightened and gray copy within it,
+no pair of distinct photos within twice it (the closest is 12 bits apart); at 8, one pair
+of the demo's flat synthetic images (scale 3) already matched."""
 
 
 class LeakageSpec(_Strict):
