@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any, ClassVar, Literal, TypeVar
 
 import yaml
-from pydantic import BaseModel, Field, ValidationError, model_validator
+from pydantic import BaseModel, Field, ValidationError, field_validator, model_validator
 from yaml.nodes import MappingNode, Node, ScalarNode, SequenceNode
 
 from tio_data.core.image_ids import ImageIdError, parse_global_id
@@ -295,6 +295,40 @@ class ExistenceSpec(FrozenModel):
         return self
 
 
+NEAR_DUPLICATE_DISTANCE = 6
+"""The default ``leakage.max_distance``: chosen from ``benchmarks/bench_near_duplicates.py``
+(README, "Leakage"): nearly every resized, re-encoded, brightened and gray copy within it,
+no pair of distinct photos within twice it (the closest is 12 bits apart); at 8, one pair
+of the demo's flat synthetic images (scale 3) already matched."""
+
+
+class LeakageSpec(FrozenModel):
+    """Leakage control beyond ids and bytes: near-copies of evaluation images (README,
+    "Leakage"). Each distinct image gets a 64-bit perceptual hash in the image stage; a
+    training record whose image is within ``max_distance`` bits of an evaluation image's
+    is a near-copy."""
+
+    near_duplicates: Literal["exclude", "report", "off"] = Field(
+        default="exclude",
+        description="exclude: near-copies leave the training split (counted per source, the "
+        "pairs in the manifest's exclusion block); report: they are only listed; off: no "
+        "perceptual hash is computed",
+    )
+    max_distance: int = Field(
+        default=NEAR_DUPLICATE_DISTANCE,
+        ge=0,
+        le=16,
+        description="Hamming distance (bits of 64) at or below which two images are "
+        "near-copies; measured in the README's table",
+    )
+
+    @field_validator("near_duplicates", mode="before")
+    @classmethod
+    def _yaml_off(cls, value: object) -> object:
+        """YAML 1.1 reads a bare ``off`` as the boolean false: that is what it means."""
+        return "off" if value is False else value
+
+
 class Recipe(FrozenModel):
     version: Literal[1] = 1
     name: str = Field(pattern=r"^[A-Za-z0-9_.-]+$")
@@ -333,6 +367,7 @@ class Recipe(FrozenModel):
     images: ImagesSpec = Field(default_factory=ImagesSpec)
     existence: ExistenceSpec = Field(default_factory=ExistenceSpec)
     tokens: TokensSpec = Field(default_factory=TokensSpec)
+    leakage: LeakageSpec = Field(default_factory=LeakageSpec)
 
     @model_validator(mode="after")
     def _check_references(self) -> Recipe:
@@ -497,6 +532,9 @@ class RecipeExtension(FrozenModel):
     tokens: TokensSpec | None = Field(
         default=None, description="the fields given replace the base's"
     )
+    leakage: LeakageSpec | None = Field(
+        default=None, description="the fields given replace the base's"
+    )
 
 
 _NULL_IS_A_VALUE = ("evaluation_splits", "exclude_image_ids")
@@ -509,7 +547,7 @@ _REPLACED = (
     "stop_question",
     "unknown_evaluation_images",
 )
-_MERGED = ("shard", "limits", "images", "existence", "tokens")
+_MERGED = ("shard", "limits", "images", "existence", "tokens", "leakage")
 
 
 def _names(values: Iterable[str]) -> str:

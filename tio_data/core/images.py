@@ -30,6 +30,7 @@ import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from tio_data.core.boxes import orient_box, oriented_size
+from tio_data.core.perceptual_hash import DECODE_SIDE, phash
 from tio_data.io import jpeg_codec
 from tio_data.io.files import tmp_path
 from tio_data.io.safe_io import FileTooLargeError, NotRegularFileError, racy, read_regular
@@ -189,6 +190,7 @@ class ShardImage:
     orientation: int  # the source's EXIF orientation, 1..8
     source_width: int | None = None  # pixels, viewed frame, before any resize
     source_height: int | None = None  # pixels
+    phash: int | None = None  # 64-bit perceptual hash (viewed frame) when asked for
 
     def __post_init__(self) -> None:
         if self.source_width is None:
@@ -664,7 +666,7 @@ def to_shard_jpeg(data: bytes, *, max_pixels: int, verified: ImageInfo | None = 
     )
 
 
-def _stored_as_is(data: bytes, info: ImageInfo) -> ShardImage:
+def _stored_as_is(data: bytes, info: ImageInfo, phash: int | None = None) -> ShardImage:
     """A passthrough JPEG's own bytes (orientation 1: its stored frame is the viewed one)."""
     return ShardImage(
         jpeg=data,
@@ -677,6 +679,7 @@ def _stored_as_is(data: bytes, info: ImageInfo) -> ShardImage:
         orientation=info.orientation,
         source_width=info.width,
         source_height=info.height,
+        phash=phash,
     )
 
 
@@ -856,7 +859,12 @@ def dct_reduction(width: int, height: int, target_width: int, target_height: int
 
 
 def prepare_shard_image(
-    data: bytes, *, scanned: ImageInfo, transform: ImageTransform, max_pixels: int
+    data: bytes,
+    *,
+    scanned: ImageInfo,
+    transform: ImageTransform,
+    max_pixels: int,
+    perceptual: bool = False,
 ) -> ShardImage:
     """The JPEG a shard stores for ``data`` under ``transform``, with one decode at most.
 
@@ -882,28 +890,69 @@ def prepare_shard_image(
     Raises :class:`ImageError` for bad data (the codes of :func:`verify_image`), and
     ``image_size_mismatch`` when the decode finds another frame (format, stored size, mode,
     orientation) than ``scanned`` says: a record's boxes are in ``scanned``'s frame.
+
+    ``perceptual``: also the image's :func:`tio_data.core.perceptual_hash.phash`, from the
+    pixels this decode gives (the stored image's when it is resized); only ``verify:
+    header`` then decodes what it would not (reduced, for the hash alone).
     """
     viewed = scanned.oriented_size
     target = fitted_size(*viewed, transform.max_side) if transform.mode == "reencode" else viewed
     if _is_passthrough(scanned) and target == viewed:
-        return _verified_as_is(data, scanned, transform.verify, max_pixels)
+        return _verified_as_is(data, scanned, transform.verify, max_pixels, perceptual)
     if transform.mode == "passthrough":
-        return _transformed(data, scanned, max_pixels, target, JPEG_QUALITY, "pillow")
+        out = _transformed(data, scanned, max_pixels, target, JPEG_QUALITY, "pillow", perceptual)
+        return out
     if transform.codec != "pillow":
-        fast = _codec_transformed(data, scanned, max_pixels, target, transform)
+        fast = _codec_transformed(data, scanned, max_pixels, target, transform, perceptual)
         if fast is not None:
             return fast
-    return _transformed(data, scanned, max_pixels, target, transform.quality, transform.codec)
+    return _transformed(
+        data, scanned, max_pixels, target, transform.quality, transform.codec, perceptual
+    )
 
 
-def _verified_as_is(data: bytes, scanned: ImageInfo, verify: str, max_pixels: int) -> ShardImage:
-    if verify == "header":
+def _verified_as_is(
+    data: bytes, scanned: ImageInfo, verify: str, max_pixels: int, perceptual: bool = False
+) -> ShardImage:
+    if verify == "header" and not perceptual:
         _check_pixels(scanned.width, scanned.height, max_pixels)
         return _stored_as_is(data, scanned)
     reduce = 1 if verify == "full" else dct_reduction(scanned.width, scanned.height, 1, 1)
-    with _decoded(data, max_pixels, reduce=reduce, sha256=scanned.sha256) as (_, info):
+    if verify == "header":  # the hash alone asks for pixels: a reduced decode, no verdict
+        reduce = _hash_reduction(scanned)
+        _check_pixels(scanned.width, scanned.height, max_pixels)
+        try:
+            with _decoded(data, max_pixels, reduce=reduce, sha256=scanned.sha256) as (im, _):
+                hashed = phash(im)
+        except ImageError:
+            hashed = None  # header: a corrupt image is stored anyway, only without a hash
+        return _stored_as_is(data, scanned, hashed)
+    with _decoded(data, max_pixels, reduce=reduce, sha256=scanned.sha256) as (im, info):
         _check_scanned(info, scanned)
-    return _stored_as_is(data, info)
+        hashed = phash(im) if perceptual else None
+    return _stored_as_is(data, info, hashed)
+
+
+def perceptual_hash_of(data: bytes, *, scanned: ImageInfo, max_pixels: int) -> int:
+    """The :func:`~tio_data.core.perceptual_hash.phash` of an image that is not stored
+    (an evaluation image no output split draws): one decode, reduced for a JPEG (DECODE_SIDE),
+    in the viewed frame, converted as a stored image would be. :class:`ImageError` for bad
+    data, as :func:`prepare_shard_image`."""
+    reduce = _hash_reduction(scanned) if scanned.format == "JPEG" else 1
+    with _decoded(data, max_pixels, reduce=reduce, sha256=scanned.sha256) as (im, info):
+        _check_scanned(info, scanned)
+        if im.mode in _PASSTHROUGH_MODES:
+            view = _oriented(im, info.orientation)
+        else:
+            view = _to_rgb8(_oriented(im, info.orientation), data, info)
+        return phash(view)
+
+
+def _hash_reduction(scanned: ImageInfo) -> int:
+    """The DCT scale of a decode for the hash alone: at least ``DECODE_SIDE`` pixels a side
+    (or the image's own size)."""
+    w, h = scanned.width, scanned.height
+    return dct_reduction(w, h, min(w, DECODE_SIDE), min(h, DECODE_SIDE))
 
 
 def _transformed(
@@ -913,6 +962,7 @@ def _transformed(
     target: tuple[int, int],
     quality: int,
     codec: str,
+    perceptual: bool = False,
 ) -> ShardImage:
     """Pillow's decode (DCT-scaled for a JPEG), orientation, colour, resize, ``codec``'s
     encode."""
@@ -923,7 +973,8 @@ def _transformed(
             reduce = 1  # not scaled (another format, or Pillow declined)
         rgb = _to_rgb8(_oriented(im, info.orientation), data, info)
     rgb = _resized(rgb, target, _covered(scanned, reduce))
-    return _converted(jpeg_codec.encode(codec, rgb, quality), scanned, rgb)
+    hashed = phash(rgb) if perceptual else None
+    return _converted(jpeg_codec.encode(codec, rgb, quality), scanned, rgb, hashed)
 
 
 def _codec_transformed(
@@ -932,6 +983,7 @@ def _codec_transformed(
     max_pixels: int,
     target: tuple[int, int],
     transform: ImageTransform,
+    perceptual: bool = False,
 ) -> ShardImage | None:
     """The codec's own decode of a YCbCr/gray JPEG, or None to leave the image to Pillow
     (another format or mode, or a JPEG the codec complains about)."""
@@ -946,7 +998,9 @@ def _codec_transformed(
         return None
     rgb = _oriented(Image.fromarray(pixels), scanned.orientation)
     rgb = _resized(rgb, target, _covered(scanned, reduce))
-    return _converted(jpeg_codec.encode(transform.codec, rgb, transform.quality), scanned, rgb)
+    hashed = phash(rgb) if perceptual else None
+    jpeg = jpeg_codec.encode(transform.codec, rgb, transform.quality)
+    return _converted(jpeg, scanned, rgb, hashed)
 
 
 def _reduction(scanned: ImageInfo, target: tuple[int, int]) -> int:
@@ -981,7 +1035,9 @@ def _resized(
     return out
 
 
-def _converted(jpeg: bytes, scanned: ImageInfo, rgb: Image.Image) -> ShardImage:
+def _converted(
+    jpeg: bytes, scanned: ImageInfo, rgb: Image.Image, phash: int | None = None
+) -> ShardImage:
     viewed = scanned.oriented_size
     return ShardImage(
         jpeg=jpeg,
@@ -994,6 +1050,7 @@ def _converted(jpeg: bytes, scanned: ImageInfo, rgb: Image.Image) -> ShardImage:
         orientation=scanned.orientation,
         source_width=viewed[0],
         source_height=viewed[1],
+        phash=phash,
     )
 
 

@@ -24,12 +24,13 @@ from tio_data.core.images import (
     ImageTransform,
     ShardImage,
     embedded_path,
+    perceptual_hash_of,
     prepare_shard_image,
     read_image,
 )
 from tio_data.io.files import tmp_path
 from tio_data.pipeline.context import BuildContext
-from tio_data.pipeline.pools import Analysis, load_scanned, pool_rows
+from tio_data.pipeline.pools import Analysis, as_bool, load_scanned, pool_rows
 from tio_data.pipeline.stages import read_arrow, write_arrow
 from tio_data.pipeline.workdir import is_done, mark_done
 
@@ -63,13 +64,17 @@ INDEX_SCHEMA = pa.schema(
         ("source_format", pa.string()),
         ("converted", pa.bool_()),
         ("orientation", pa.int8()),
+        ("phash", pa.uint64()),  # perceptual hash; null when near_duplicates is off
+        ("hash_only", pa.bool_()),  # an evaluation image hashed, not stored (no pack)
     ]
 )
 
 
 def list_wanted(ctx: BuildContext, a: Analysis) -> int:
     """Write ``wanted.arrow`` from the pools of ``a`` (the plan's own analysis), once: a
-    rerun reuses it; returns the number of tasks.
+    rerun reuses it; returns the number of tasks. The pools' images come first (sha256
+    order), then, for the near-copy check, the evaluation images that are not among them
+    (``hash_only``: hashed, not stored).
 
     The driver lists the work (``wanted.arrow``: one row per distinct image, the first record
     that shows it giving the path, sorted by sha256); the tasks are fixed slices of that list
@@ -85,34 +90,61 @@ def list_wanted(ctx: BuildContext, a: Analysis) -> int:
     wd = ctx.workdir
     if not wd.images_wanted.exists():
         pools = pool_rows(ctx, a)
-        tables = []
-        for source in a.sources:
-            rows = [r for (_, s), r in pools.items() if s == source]
-            if not rows:
-                continue
-            chosen = np.unique(np.concatenate(rows))
-            t = load_scanned(ctx, source, _WANTED_COLUMNS).take(pa.array(chosen))
-            tables.append(t.drop_columns(["file_index", "row"]))
-        wd.images_wanted.parent.mkdir(parents=True, exist_ok=True)
-        if tables:
-            # the first record (sources by name, then scan order) that shows an image
-            # names the file to read; any other has the same bytes
-            wanted = pa.concat_tables(tables).combine_chunks()
-            first = pc.sort_indices(
-                pa.table({"sha": wanted.column("image_sha256"), "i": np.arange(wanted.num_rows)}),
-                sort_keys=[("sha", "ascending"), ("i", "ascending")],
+        stored = _distinct_images(
+            ctx, a, {s: [r for (_, x), r in pools.items() if x == s] for s in a.sources}
+        )
+        stored = stored.append_column("hash_only", pa.array(np.zeros(stored.num_rows, bool)))
+        parts = [stored]
+        if ctx.recipe.leakage.near_duplicates != "off":
+            only = _distinct_images(
+                ctx, a, {s: [evaluation_rows(a, ctx.recipe.train_split, s)] for s in a.sources}
             )
-            wanted = wanted.take(first)
-            shas = wanted.column("image_sha256")
-            keep = np.ones(wanted.num_rows, dtype=bool)
-            if wanted.num_rows > 1:
-                keep[1:] = ~np.asarray(pc.equal(shas[1:], shas[:-1]), dtype=bool)
-            wanted = wanted.filter(pa.array(keep))
-        else:
-            wanted = pa.schema([_scan_field(c) for c in _WANTED_COLUMNS]).empty_table()
-        write_arrow(wd.images_wanted, wanted)
+            only = only.filter(
+                pc.invert(pc.is_in(only.column("image_sha256"), stored.column("image_sha256")))
+            )
+            parts.append(only.append_column("hash_only", pa.array(np.ones(only.num_rows, bool))))
+        wd.images_wanted.parent.mkdir(parents=True, exist_ok=True)
+        write_arrow(wd.images_wanted, pa.concat_tables(parts).combine_chunks())
     n = read_arrow(wd.images_wanted).num_rows
     return -(-n // IMAGES_PER_TASK)
+
+
+def evaluation_rows(a: Analysis, train_split: str, source: str) -> np.ndarray:
+    """Scan rows of ``source`` whose image is an evaluation image the near-copy check
+    compares against: first-seen records of an evaluation split, and training records
+    excluded by id or bytes (an image named as an evaluation image)."""
+    t = a.scanned[source]
+    names = pa.array(a.eval_splits, pa.string())
+    in_eval = as_bool(pc.is_in(t.column("split"), names)) & a.valid[source]
+    return np.flatnonzero(in_eval | a.excluded[source])
+
+
+def _distinct_images(ctx: BuildContext, a: Analysis, rows: dict[str, list[np.ndarray]]) -> pa.Table:
+    """One row per distinct image (``_WANTED_COLUMNS``) of the given scan rows, sorted by
+    sha256: the first record (sources by name, then scan order) that shows an image names
+    the file to read; any other has the same bytes."""
+    tables = []
+    for source in a.sources:
+        chosen = [r for r in rows.get(source, []) if len(r)]
+        if not chosen:
+            continue
+        t = load_scanned(ctx, source, _WANTED_COLUMNS).take(
+            pa.array(np.unique(np.concatenate(chosen)))
+        )
+        tables.append(t.drop_columns(["file_index", "row"]))
+    if not tables:
+        return pa.schema([_scan_field(c) for c in _WANTED_COLUMNS]).empty_table()
+    wanted = pa.concat_tables(tables).combine_chunks()
+    first = pc.sort_indices(
+        pa.table({"sha": wanted.column("image_sha256"), "i": np.arange(wanted.num_rows)}),
+        sort_keys=[("sha", "ascending"), ("i", "ascending")],
+    )
+    wanted = wanted.take(first)
+    shas = wanted.column("image_sha256")
+    keep = np.ones(wanted.num_rows, dtype=bool)
+    if wanted.num_rows > 1:
+        keep[1:] = ~np.asarray(pc.equal(shas[1:], shas[:-1]), dtype=bool)
+    return wanted.filter(pa.array(keep))
 
 
 def _scan_field(name: str) -> pa.Field:
@@ -121,9 +153,9 @@ def _scan_field(name: str) -> pa.Field:
     return SCAN_INDEX_SCHEMA.field(name)
 
 
-def _refused(sha: str, err: ImageError) -> dict[str, Any]:
+def _refused(sha: str, err: ImageError, hash_only: bool = False) -> dict[str, Any]:
     row: dict[str, Any] = dict.fromkeys(INDEX_SCHEMA.names)
-    row.update(source_sha256=sha, ok=False, code=err.code, message=str(err))
+    row.update(source_sha256=sha, ok=False, code=err.code, message=str(err), hash_only=hash_only)
     return row
 
 
@@ -142,10 +174,16 @@ def run_image_task(ctx: BuildContext, index: int) -> int:
     with open(tmp, "wb") as pack:
         for w in wanted.to_pylist():
             sha = w["image_sha256"]
+            hash_only = bool(w["hash_only"])
             try:
-                shard = _prepare(ctx, w, transform)
+                data, scanned = _read_checked(ctx, w)
+                if hash_only:
+                    max_pixels = ctx.recipe.limits.max_image_pixels
+                    rows.append(_hashed_only(sha, data, scanned, max_pixels))
+                    continue
+                shard = _prepare(ctx, w, data, scanned, transform)
             except ImageError as err:
-                rows.append(_refused(sha, err))
+                rows.append(_refused(sha, err, hash_only))
                 continue
             pack.write(shard.jpeg)
             rows.append(
@@ -165,6 +203,8 @@ def run_image_task(ctx: BuildContext, index: int) -> int:
                     "source_format": shard.source_format,
                     "converted": shard.converted,
                     "orientation": shard.orientation,
+                    "phash": shard.phash,
+                    "hash_only": False,
                 }
             )
             offset += len(shard.jpeg)
@@ -174,30 +214,46 @@ def run_image_task(ctx: BuildContext, index: int) -> int:
     return len(rows)
 
 
-def _prepare(ctx: BuildContext, w: dict[str, Any], transform: ImageTransform) -> ShardImage:
-    """One wanted image read, checked against what the scan hashed and read of its
-    header, and prepared for the shards; an :class:`ImageError` when it cannot be."""
+def _read_checked(ctx: BuildContext, w: dict[str, Any]) -> tuple[bytes, ImageInfo]:
+    """One wanted image's bytes, checked against what the scan hashed, and what the scan
+    read of its header (stored size, before EXIF orientation)."""
     wd, limits, sha = ctx.workdir, ctx.recipe.limits, w["image_sha256"]
     if w["image_path"] is not None:
         path = ctx.sources_root / w["image_path"]
     else:
         path = embedded_path(wd.images, w["image_embedded"] or "")
-    oriented = (w["image_width"], w["image_height"])
-    stored = oriented_size(*oriented, w["image_orientation"])  # its own inverse
+    stored = oriented_size(w["image_width"], w["image_height"], w["image_orientation"])
     data = read_image(path, max_bytes=limits.max_image_bytes)
     if hashlib.sha256(data).hexdigest() != sha:
         raise ImageError("image_changed", "the file changed since the scan read it")
     scanned = ImageInfo(
         format=w["image_format"],
-        width=stored[0],
+        width=stored[0],  # oriented_size is its own inverse
         height=stored[1],
         orientation=w["image_orientation"],
         mode=w["image_mode"],
         sha256=sha,
     )
+    return data, scanned
+
+
+def _prepare(
+    ctx: BuildContext,
+    w: dict[str, Any],
+    data: bytes,
+    scanned: ImageInfo,
+    transform: ImageTransform,
+) -> ShardImage:
+    """One wanted image prepared for the shards (with its perceptual hash unless the
+    recipe turns near-copies off); an :class:`ImageError` when it cannot be."""
     shard = prepare_shard_image(
-        data, scanned=scanned, transform=transform, max_pixels=limits.max_image_pixels
+        data,
+        scanned=scanned,
+        transform=transform,
+        max_pixels=ctx.recipe.limits.max_image_pixels,
+        perceptual=ctx.recipe.leakage.near_duplicates != "off",
     )
+    oriented = (w["image_width"], w["image_height"])
     if (shard.source_width, shard.source_height) != oriented:
         raise ImageError(
             "image_size_mismatch",
@@ -207,6 +263,14 @@ def _prepare(ctx: BuildContext, w: dict[str, Any], transform: ImageTransform) ->
     return shard
 
 
+def _hashed_only(sha: str, data: bytes, scanned: ImageInfo, max_pixels: int) -> dict[str, Any]:
+    """The index row of an evaluation image hashed for the near-copy check alone."""
+    row: dict[str, Any] = dict.fromkeys(INDEX_SCHEMA.names)
+    value = perceptual_hash_of(data, scanned=scanned, max_pixels=max_pixels)
+    row.update(source_sha256=sha, ok=True, phash=value, hash_only=True)
+    return row
+
+
 def merge_index(ctx: BuildContext, n_tasks: int) -> None:
     """One index for the write stage, in sha256 order (the slices already are)."""
     wd = ctx.workdir
@@ -214,7 +278,7 @@ def merge_index(ctx: BuildContext, n_tasks: int) -> None:
         return
     parts = [read_arrow(wd.image_index_part(i)) for i in range(n_tasks)]
     table = pa.concat_tables(parts) if parts else INDEX_SCHEMA.empty_table()
-    write_arrow(wd.image_index, table.combine_chunks())
+    write_arrow(wd.image_index, table.combine_chunks().sort_by("source_sha256"))
 
 
 def image_failures(ctx: BuildContext) -> dict[str, tuple[str, str]]:
@@ -225,6 +289,7 @@ def image_failures(ctx: BuildContext) -> dict[str, tuple[str, str]]:
         return {}
     t = read_arrow(path)
     t = t.filter(pc.invert(t.column("ok")))  # a mask, not an expression: no query engine
+    t = t.filter(pc.invert(t.column("hash_only")))  # not stored: their failure rejects nothing
     return {
         r["source_sha256"]: (r["code"], r["message"])
         for r in t.select(["source_sha256", "code", "message"]).to_pylist()
@@ -235,6 +300,7 @@ def stage_summary(ctx: BuildContext) -> dict[str, Any]:
     """What the stage did, for the manifest: the transform, the codec and the totals."""
     transform = ImageTransform.from_spec(ctx.recipe.images)
     t = read_arrow(ctx.workdir.image_index)
+    t = t.filter(pc.invert(t.column("hash_only")))  # evaluation images hashed, not stored
     ok = t.filter(t.column("ok"))
     refused = Counter(t.filter(pc.invert(t.column("ok"))).column("code").to_pylist())
     return {
@@ -284,9 +350,9 @@ class StoredImages:
         rows = index.filter(pc.is_in(index.column("source_sha256"), wanted))
         self._by_sha: dict[str, StoredImage] = {}
         for r in rows.to_pylist():
-            if not r["ok"]:  # the plan rejected its records: a bug if a sample asks for it
+            if not r["ok"] or r["hash_only"]:  # a bug if a sample asks for it
                 continue
-            del r["ok"], r["code"], r["message"]
+            del r["ok"], r["code"], r["message"], r["phash"], r["hash_only"]
             self._by_sha[r["source_sha256"]] = StoredImage(**r)
         self._packs: dict[int, int] = {}
 

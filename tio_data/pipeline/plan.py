@@ -1,5 +1,6 @@
 """Stage 3 of 5 (scan, images, plan, write, finalize), plan: TiO's mixing rule (spec §5)
-over the scanned records, with every evaluation image kept out of the training split.
+over the scanned records, with every evaluation image kept out of the training split
+(by id, by bytes and as a near-copy: :mod:`tio_data.pipeline.near_duplicates`).
 Every random choice is a hash of ``(seed, purpose, split, source, task, record uid)``, so
 a record's fate does not change when other records are added, removed or reordered. The
 plan is a table with one row per sample, cut into shards, so that each write task is a
@@ -26,6 +27,7 @@ from tio_data.outputs.manifest import ExclusionCounts, MixingEntry
 from tio_data.pipeline.context import BuildContext
 from tio_data.pipeline.hashing import hash64
 from tio_data.pipeline.image_stage import image_failures
+from tio_data.pipeline.near_duplicates import NearCopies, find_near_copies
 from tio_data.pipeline.pools import Analysis, analyse, as_bool, pool_rows
 from tio_data.pipeline.render import encode_choice
 from tio_data.pipeline.scan import (
@@ -245,6 +247,30 @@ def _image_rejects(
     return refused, rejects
 
 
+def _train_pool(
+    pools: dict[tuple[str, str], np.ndarray], train: str, source: str, refused: np.ndarray
+) -> np.ndarray:
+    """The scan rows of ``source`` the training split may draw, refused images left out."""
+    rows = pools.get((train, source))
+    if rows is None:
+        return np.zeros(0, dtype=np.int64)
+    return rows[~refused[rows]]
+
+
+def _by_source(a: Analysis, near: dict[str, np.ndarray] | None) -> dict[str, dict[str, int]]:
+    """The id and content exclusions per source, with the near-copies excluded."""
+    out = {}
+    for s, counts in a.exclusion_by_source.items():
+        hit = near[s] if near is not None else np.zeros(a.scanned[s].num_rows, dtype=bool)
+        shas = a.scanned[s].column("image_sha256").filter(pa.array(hit))
+        out[s] = {
+            **counts,
+            "records_near_duplicate": int(hit.sum()),
+            "images_near_duplicate": len(set(shas.to_pylist())),
+        }
+    return out
+
+
 def make_plan(ctx: BuildContext, analysis: Analysis | None = None) -> PlanSummary:
     """Compute and persist the plan; returns its summary (also written to plan.json).
     ``analysis``: the one the image stage listed its work from (computed here if None).
@@ -262,6 +288,15 @@ def make_plan(ctx: BuildContext, analysis: Analysis | None = None) -> PlanSummar
     a = analysis if analysis is not None else analyse(ctx)
     all_pools = pool_rows(ctx, a)
     refused, image_rejects = _image_rejects(ctx, a, all_pools)
+    train = ctx.recipe.train_split
+    near = find_near_copies(
+        ctx, a, {s: _train_pool(all_pools, train, s, refused[s]) for s in a.sources}
+    )
+    excluded = dict(a.excluded)  # by id and bytes; in exclude mode, near-copies too
+    for s in a.sources:
+        hit = near.excluded(s)
+        if hit is not None:
+            excluded[s] = excluded[s] | hit
     used = {s: np.zeros(a.scanned[s].num_rows, dtype=bool) for s in a.sources}
     mixing: list[MixingEntry] = []
     split_info: dict[str, SplitPlan] = {}
@@ -271,7 +306,7 @@ def make_plan(ctx: BuildContext, analysis: Analysis | None = None) -> PlanSummar
         pools = {}
         for s in {e.source for e in spec.tasks}:
             rows = all_pools[(split, s)]
-            pools[s] = rows[~refused[s][rows]]
+            pools[s] = rows[~refused[s][rows] & ~excluded[s][rows]]
         groups = _draw_split(ctx, split, pools, a.scanned, mixing)
         for entry, _, chosen in groups:
             used[entry.source][chosen] = True
@@ -279,8 +314,8 @@ def make_plan(ctx: BuildContext, analysis: Analysis | None = None) -> PlanSummar
     summary = PlanSummary(
         splits=split_info,
         mixing=mixing,
-        accounting=_accounting(a, refused, image_rejects, used),
-        exclusion=_exclusion_counts(ctx, a),
+        accounting=_accounting(a, excluded, refused, image_rejects, used),
+        exclusion=_exclusion_counts(ctx, a, excluded, near),
     )
     # the plan's rejects: records read twice, then records whose image was refused
     rejects = [*a.dup_rejects, *image_rejects]
@@ -384,6 +419,7 @@ def _write_split_plan(
 
 def _accounting(
     a: Analysis,
+    excluded: dict[str, np.ndarray],
     refused: dict[str, np.ndarray],
     image_rejects: list[Reject],
     used: dict[str, np.ndarray],
@@ -392,7 +428,7 @@ def _accounting(
     refused_by_reason: dict[str, Counter[str]] = {s: Counter() for s in a.sources}
     for r in image_rejects:
         refused_by_reason[r.source][r.reason] += 1
-    valid, excluded = a.valid, a.excluded
+    valid = a.valid
     return {
         s: SourceAccounting(
             records=int(a.scanned[s].num_rows),
@@ -406,7 +442,11 @@ def _accounting(
     }
 
 
-def _exclusion_counts(ctx: BuildContext, a: Analysis) -> ExclusionCounts:
+def _exclusion_counts(
+    ctx: BuildContext, a: Analysis, excluded: dict[str, np.ndarray], near: NearCopies
+) -> ExclusionCounts:
+    """The manifest's exclusion block: where the evaluation images came from, and what
+    each source lost to them (``excluded``: by id, bytes and near-copies)."""
     evaluation = a.evaluation
     return ExclusionCounts.model_validate(
         {
@@ -419,8 +459,9 @@ def _exclusion_counts(ctx: BuildContext, a: Analysis) -> ExclusionCounts:
             "image_sha256_total": len(evaluation.sha256),
             "rejected_evaluation_records_without_image": evaluation.without_image,
             "unknown_evaluation_images": list(evaluation.unknown),
-            "excluded_records": {s: int(a.excluded[s].sum()) for s in a.sources},
-            "by_source": a.exclusion_by_source,
+            "excluded_records": {s: int(excluded[s].sum()) for s in a.sources},
+            "by_source": _by_source(a, near.rows if near.exclude else None),
+            "near_duplicates": near.summary,
         }
     )
 
