@@ -49,7 +49,14 @@ from tio_data.core.images import (
     perceptual_hash_of,
     prepare_shard_image,
 )
-from tio_data.core.perceptual_hash import HammingIndex, hamming, popcount64
+from tio_data.core.perceptual_hash import (
+    CROP_MARGIN,
+    CROP_SHARES,
+    HASH_BITS,
+    HammingIndex,
+    hamming,
+    popcount64,
+)
 from tio_data.demo.photos import DemoImages, Family, render_photo
 from tio_data.demo.scene import _ImageSpec
 
@@ -143,23 +150,31 @@ def training_hash(data: bytes, transform: ImageTransform) -> int:
     return shard.phash
 
 
-def evaluation_hash(data: bytes) -> int:
-    """An evaluation image's hash when no split draws it: the hash-only reduced decode."""
-    return perceptual_hash_of(data, scanned=_scanned(data), max_pixels=MAX_PIXELS)
+def evaluation_hashes(data: bytes) -> list[int]:
+    """An evaluation image's hashes when no split draws it (the hash-only reduced decode):
+    the image's, then its crops' (``leakage.crops``, the default)."""
+    hashes = perceptual_hash_of(data, scanned=_scanned(data), max_pixels=MAX_PIXELS, crops=True)
+    return [hashes.image, *hashes.crops]
 
 
-def recall(photos: list[bytes], transform: ImageTransform, seed: int) -> dict[str, list[int]]:
-    """Per kind, the distance of each copy to its photo."""
-    out: dict[str, list[int]] = {k: [] for k in KINDS}
+def recall(
+    photos: list[bytes], transform: ImageTransform, seed: int
+) -> dict[str, dict[str, list[int]]]:
+    """Per kind, the distance of each copy to its photo: to the photo's own hash
+    (``whole``), and with the crops' hashes (``crops``: the smaller of that and the nearest
+    crop's distance plus ``CROP_MARGIN``, so that "within d" means what the build does)."""
+    out: dict[str, dict[str, list[int]]] = {k: {"whole": [], "crops": []} for k in KINDS}
     for n, data in enumerate(photos):
-        original = evaluation_hash(data)
+        original = evaluation_hashes(data)
         with Image.open(io.BytesIO(data)) as im:
             im.load()
             for kind, make in KINDS.items():
                 rng = random.Random(f"{seed}:{n}:{kind}")
                 copy = make(im, rng)
                 copy_bytes = copy if isinstance(copy, bytes) else _jpeg(copy)
-                out[kind].append(hamming(original, training_hash(copy_bytes, transform)))
+                copied = training_hash(copy_bytes, transform)
+                out[kind]["whole"].append(hamming(original[0], copied))
+                out[kind]["crops"].append(_effective(copied, original))
     return out
 
 
@@ -169,6 +184,28 @@ def false_matches(hashes: list[int]) -> tuple[int, dict[int, int], int]:
     i, j = np.triu_indices(len(h), k=1)
     d = popcount64(h[i] ^ h[j])
     return len(d), {t: int((d <= t).sum()) for t in DISTANCES}, int(d.min())
+
+
+def _effective(training: int, evaluation: list[int]) -> int:
+    """The distance the build compares with ``max_distance`` (see :func:`recall`)."""
+    crops = min((hamming(training, h) for h in evaluation[1:]), default=HASH_BITS)
+    return min(hamming(training, evaluation[0]), crops + CROP_MARGIN)
+
+
+def false_matches_with_crops(
+    training: list[int], evaluation: list[list[int]]
+) -> tuple[int, dict[int, int], int]:
+    """As :func:`false_matches`, for every (training photo, other evaluation photo) pair,
+    by the distance the build compares (:func:`_effective`; ordered pairs: the crops make
+    the comparison asymmetric)."""
+    t = np.array(training, dtype=np.uint64)
+    nearest = []
+    for j, hashes in enumerate(evaluation):
+        d = popcount64(t[:, None] ^ np.array(hashes, dtype=np.uint64)[None, :])
+        d = np.minimum(d[:, 0], d[:, 1:].min(axis=1) + CROP_MARGIN)
+        nearest.append(np.delete(d, j))
+    d = np.concatenate(nearest)
+    return len(d), {x: int((d <= x).sum()) for x in DISTANCES}, int(d.min())
 
 
 def _cpu(f: Callable[..., object], *args: object) -> float:
@@ -200,6 +237,26 @@ def stage_cost(photos: list[bytes], transform: ImageTransform, rounds: int) -> t
         base += min(a)
         with_hash += min(b)
     return base / len(photos), with_hash / base
+
+
+def _hash_only(data: bytes, info: ImageInfo, crops: bool) -> None:
+    perceptual_hash_of(data, scanned=info, max_pixels=MAX_PIXELS, crops=crops)
+
+
+def crop_cost(photos: list[bytes], rounds: int) -> tuple[float, float]:
+    """(CPU seconds per evaluation image for the hash-only decode and hash, the same with
+    its crops' hashes): what ``leakage.crops`` adds per evaluation image, fastest of
+    ``rounds`` back-to-back runs each."""
+    plain = with_crops = 0.0
+    for data in photos:
+        info = _scanned(data)
+        runs: dict[bool, list[float]] = {False: [], True: []}
+        for r in range(rounds):
+            for crops in (False, True) if r % 2 else (True, False):
+                runs[crops].append(_cpu(_hash_only, data, info, crops))
+        plain += min(runs[False])
+        with_crops += min(runs[True])
+    return plain / len(photos), with_crops / len(photos)
 
 
 def index_time(n_train: int, n_eval: int, distance: int, seed: int) -> tuple[float, int]:
@@ -256,19 +313,39 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     distances = recall(photos, default, args.seed)
     print(f"recall on {len(photos)} photos ({args.coco} COCO, {args.openimages} OpenImages)")
-    print("| copy | " + " | ".join(f"d <= {t}" for t in DISTANCES) + " | median | max |")
-    print("|---|" + "---|" * (len(DISTANCES) + 2))
-    table = {}
-    for kind, ds in distances.items():
-        shares = [sum(d <= t for d in ds) / len(ds) for t in DISTANCES]
-        table[kind] = {"recall": dict(zip(DISTANCES, shares, strict=True)), "max": max(ds)}
-        cells = " | ".join(f"{100 * s:.1f} %" for s in shares)
-        print(f"| {kind} | {cells} | {statistics.median(ds):g} | {max(ds)} |")
+    table: dict[str, dict[str, object]] = {}
+    for side in ("whole", "crops"):
+        print(
+            f"\n{side}: the copy's distance to "
+            + ("the photo's own hash" if side == "whole" else "the nearest of its 19 hashes")
+        )
+        print("| copy | " + " | ".join(f"d <= {t}" for t in DISTANCES) + " | median | max |")
+        print("|---|" + "---|" * (len(DISTANCES) + 2))
+        for kind, by_side in distances.items():
+            ds = by_side[side]
+            shares = [sum(d <= t for d in ds) / len(ds) for t in DISTANCES]
+            table.setdefault(kind, {})[side] = {
+                "recall": dict(zip(DISTANCES, shares, strict=True)),
+                "median": statistics.median(ds),
+                "max": max(ds),
+            }
+            cells = " | ".join(f"{100 * s:.1f} %" for s in shares)
+            print(f"| {kind} | {cells} | {statistics.median(ds):g} | {max(ds)} |")
     result["recall"] = table
 
+    evaluation = [evaluation_hashes(d) for d in photos]
+    training = [training_hash(d, default) for d in photos]
+    pairs, within, smallest = false_matches_with_crops(training, evaluation)
+    print(
+        f"false matches among {pairs:,} (training photo, other evaluation photo) pairs, "
+        f"with the 19 evaluation hashes (crops within d - {CROP_MARGIN}): "
+        + ", ".join(f"d <= {t}: {n}" for t, n in within.items())
+        + f"; smallest distance {smallest}"
+    )
+    result["false_matches with crops"] = {"pairs": pairs, "within": within, "min": smallest}
     for name, hashes in (
-        ("evaluation hashes (reduced decode)", [evaluation_hash(d) for d in photos]),
-        ("training hashes (full decode)", [training_hash(d, default) for d in photos]),
+        ("evaluation hashes (reduced decode)", [e[0] for e in evaluation]),
+        ("training hashes (full decode)", training),
     ):
         pairs, within, smallest = false_matches(hashes)
         print(
@@ -286,6 +363,19 @@ def main(argv: list[str] | None = None) -> int:
         )
         result[f"cost {label}"] = {"per_image_s": per_image, "ratio": ratio}
 
+    plain, cropped = crop_cost(photos[: max(40, len(photos) // 4)], args.rounds)
+    print(
+        f"evaluation image, hash-only decode: {1e3 * plain:.2f} ms; with its crops' hashes "
+        f"{1e3 * cropped:.2f} ms"
+    )
+    result["cost crops"] = {"plain_s": plain, "with_crops_s": cropped}
+    n_crops = 1 + 9 * len(CROP_SHARES)
+    seconds, found = index_time(args.index_train, n_crops * args.index_eval, 6, args.seed)
+    print(
+        f"index with crops: {args.index_train:,} x {n_crops} x {args.index_eval:,} random "
+        f"hashes, d <= 6: {seconds:.2f} s CPU ({found} pairs)"
+    )
+    result["index d6 with crops"] = seconds
     for d in DISTANCES:
         seconds, found = index_time(args.index_train, args.index_eval, d, args.seed)
         print(

@@ -1,7 +1,8 @@
 """Near-copies of evaluation images planted in other sources' training records, under new
 ids and new bytes (resized, re-encoded, cropped by 4 %, gray), leave the training split;
 nothing else does; a mirrored copy stays; ``report`` lists them, ``off`` does not look;
-the result does not depend on the number of workers."""
+the result does not depend on the number of workers; a 5 % off-centre crop is found by the
+evaluation image's crop hashes only."""
 
 from __future__ import annotations
 
@@ -265,3 +266,51 @@ def test_the_same_with_two_workers(planted_tree, tmp_path: Path) -> None:
     two = run_build(FULL, tree, tmp_path / "two", progress=False, workers=2).manifest
     assert one["exclusion"] == two["exclusion"]
     assert one["shards"] == two["shards"]
+
+
+def _cropped(im: Image.Image, left: float, top: float, right: float, bottom: float):
+    """``im`` with these shares of its width and height cut off each side."""
+    w, h = im.size
+    box = (round(w * left), round(h * top), w - round(w * right), h - round(h * bottom))
+    return im.crop(box)
+
+
+def test_a_copy_cropped_by_5_percent_is_found_by_the_crop_hashes(
+    demo_sources: Path, tmp_path: Path
+) -> None:
+    """A photo-like OpenImages test image, and in LLaVA's training records a copy of it
+    cropped by 5 % off-centre (4 % from the left, 1 % from the right; 1 % and 4 % top and
+    bottom), which its own hash misses: with ``leakage.crops`` (the default) the copy
+    leaves training, with ``crops: false`` it stays."""
+    from tio_data.demo.photos import DemoImages, render_photo
+    from tio_data.demo.scene import _ImageSpec
+
+    tree = tmp_path / "tree"
+    shutil.copytree(demo_sources, tree)
+    target = _evaluation_images(tree)["openimages_test"]
+    with Image.open(target) as im:
+        size = im.size
+    spec = _ImageSpec(key="p", rel_path="p.jpg", width=size[0], height=size[1], objects=())
+    target.write_bytes(render_photo(spec, 1, DemoImages(style="photo"), "openimages"))
+    copy = _cropped(_open(target), 0.04, 0.01, 0.01, 0.04)
+    assert hamming(phash(copy), phash(_open(target))) > NEAR_DUPLICATE_DISTANCE
+    sha = hashlib.sha256(_save(copy, tree / "coco" / "train2017" / f"{LLAVA_ID:012d}.jpg"))
+    llava = tree / "llava" / "conversation_58k.json"
+    items = json.loads(llava.read_text())
+    items.append({**items[0], "id": f"{LLAVA_ID:012d}", "image": f"{LLAVA_ID:012d}.jpg"})
+    llava.write_text(json.dumps(items, indent=1))
+
+    with_crops = run_build(FULL, tree, tmp_path / "crops", progress=False).manifest
+    near = with_crops["exclusion"]["near_duplicates"]
+    assert [p["train"]["sha256"] for p in near["top_pairs"]] == [sha.hexdigest()]
+    assert near["top_pairs"][0]["evaluation"]["path"] == target.relative_to(tree).as_posix()
+    assert near["records"]["llava_conversation_58k"] == 1
+    assert near["evaluation_hashes"] > near["evaluation_images"]  # the crops' too
+
+    recipe = tmp_path / "no_crops.yaml"
+    recipe.write_text(
+        f"version: 1\nextends: {FULL}\nname: no_crops\nleakage: {{crops: false}}\n"
+    )
+    plain = run_build(recipe, tree, tmp_path / "plain", progress=False).manifest
+    near = plain["exclusion"]["near_duplicates"]
+    assert near["pairs"] == 0 and near["evaluation_hashes"] == near["evaluation_images"]

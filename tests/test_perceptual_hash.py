@@ -20,7 +20,15 @@ from tio_data.core.images import (
     perceptual_hash_of,
     prepare_shard_image,
 )
-from tio_data.core.perceptual_hash import HammingIndex, bands, hamming, phash, popcount64
+from tio_data.core.perceptual_hash import (
+    CROP_SHARES,
+    HammingIndex,
+    bands,
+    crop_hashes,
+    hamming,
+    phash,
+    popcount64,
+)
 from tio_data.demo.photos import DemoImages, render_photo
 from tio_data.demo.scene import _ImageSpec
 
@@ -106,11 +114,61 @@ def test_the_stage_decode_and_the_hash_only_decode_agree(photos: list[Image.Imag
         assert stored.jpeg == data  # passthrough: the hash changes nothing stored
         assert stored.phash is not None
         only = perceptual_hash_of(data, scanned=scanned, max_pixels=MAX_PIXELS)
-        assert hamming(stored.phash, only) <= 4
+        assert hamming(stored.phash, only.image) <= 4 and only.crops == ()
         plain = prepare_shard_image(
             data, scanned=scanned, transform=transform, max_pixels=MAX_PIXELS
         )
         assert plain.phash is None and plain.jpeg == stored.jpeg
+
+
+def _cropped(im: Image.Image, share: float, rng: random.Random) -> Image.Image:
+    """``im`` with ``share`` of each side cut, split at random between its two ends."""
+    cw, ch = round(im.width * share), round(im.height * share)
+    left, top = rng.randint(0, cw), rng.randint(0, ch)
+    return im.crop((left, top, im.width - (cw - left), im.height - (ch - top)))
+
+
+def test_cropped_copies_are_near_a_crop_hash(photos: list[Image.Image]) -> None:
+    """A copy cropped by 3-8 % (cut anywhere between the ends) is within the distance of
+    one of the evaluation image's crop hashes, mostly not of its own hash; a mirror of the
+    image is near none of them."""
+    rng = random.Random(5)
+    whole_misses = 0
+    for im in photos:
+        crops = crop_hashes(im)
+        assert len(crops) == 9 * len(CROP_SHARES)
+        for share in (0.03, 0.05, 0.08):
+            copy = phash(_reloaded(_cropped(im, share, rng)))
+            assert min(hamming(copy, c) for c in crops) <= D
+            whole_misses += hamming(copy, phash(im)) > D
+        mirror = phash(im.transpose(Image.Transpose.FLIP_LEFT_RIGHT))
+        assert min(hamming(mirror, c) for c in (phash(im), *crops)) > D
+    assert whole_misses >= len(photos)  # without the crops these would be missed
+
+
+def test_the_stage_gives_crop_hashes_from_its_own_decode(photos: list[Image.Image]) -> None:
+    """Asked for crops (an evaluation image), the stored image's decode and the hash-only
+    reduced decode give the 18 crop hashes, within a few bits of each other (a crop's
+    bounds fall on other pixels at the reduced size)."""
+    transform = ImageTransform(
+        mode="passthrough", max_side=None, quality=90, verify="full", codec="pillow"
+    )
+    distances = []
+    for im in photos[:3]:
+        data = _jpeg(im)
+        scanned = inspect_image(data, max_pixels=MAX_PIXELS)
+        stored = prepare_shard_image(
+            data,
+            scanned=scanned,
+            transform=transform,
+            max_pixels=MAX_PIXELS,
+            perceptual=True,
+            crops=True,
+        )
+        assert stored.jpeg == data and len(stored.crop_hashes) == 9 * len(CROP_SHARES)
+        only = perceptual_hash_of(data, scanned=scanned, max_pixels=MAX_PIXELS, crops=True)
+        distances += [hamming(a, b) for a, b in zip(stored.crop_hashes, only.crops, strict=True)]
+    assert max(distances) <= D and sorted(distances)[len(distances) // 2] <= 2, distances
 
 
 def test_a_rotated_source_is_hashed_in_its_viewed_frame(photos: list[Image.Image]) -> None:
@@ -122,7 +180,8 @@ def test_a_rotated_source_is_hashed_in_its_viewed_frame(photos: list[Image.Image
     data = buf.getvalue()
     scanned = inspect_image(data, max_pixels=MAX_PIXELS)
     assert scanned.orientation == 6
-    assert hamming(perceptual_hash_of(data, scanned=scanned, max_pixels=MAX_PIXELS), phash(im)) <= D
+    hashed = perceptual_hash_of(data, scanned=scanned, max_pixels=MAX_PIXELS)
+    assert hamming(hashed.image, phash(im)) <= D
 
 
 def test_popcount_matches_python() -> None:

@@ -321,6 +321,12 @@ class LeakageSpec(FrozenModel):
         description="Hamming distance (bits of 64) at or below which two images are "
         "near-copies; measured in the README's table",
     )
+    crops: bool = Field(
+        default=True,
+        description="also compare each evaluation image's crops (4 % and 8 % of each side, "
+        "at 9 anchors: tio_data.core.perceptual_hash.CROP_SHARES) with the training images, "
+        "so that a cropped copy is found (README's table)",
+    )
 
     @field_validator("near_duplicates", mode="before")
     @classmethod

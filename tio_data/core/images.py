@@ -30,7 +30,7 @@ import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from tio_data.core.boxes import orient_box, oriented_size
-from tio_data.core.perceptual_hash import DECODE_SIDE, phash
+from tio_data.core.perceptual_hash import DECODE_SIDE, PerceptualHashes, perceptual_hashes
 from tio_data.io import jpeg_codec
 from tio_data.io.files import tmp_path
 from tio_data.io.safe_io import FileTooLargeError, NotRegularFileError, racy, read_regular
@@ -191,6 +191,7 @@ class ShardImage:
     source_width: int | None = None  # pixels, viewed frame, before any resize
     source_height: int | None = None  # pixels
     phash: int | None = None  # 64-bit perceptual hash (viewed frame) when asked for
+    crop_hashes: tuple[int, ...] = ()  # of its crops (an evaluation image), when asked for
 
     def __post_init__(self) -> None:
         if self.source_width is None:
@@ -666,7 +667,9 @@ def to_shard_jpeg(data: bytes, *, max_pixels: int, verified: ImageInfo | None = 
     )
 
 
-def _stored_as_is(data: bytes, info: ImageInfo, phash: int | None = None) -> ShardImage:
+def _stored_as_is(
+    data: bytes, info: ImageInfo, hashes: PerceptualHashes | None = None
+) -> ShardImage:
     """A passthrough JPEG's own bytes (orientation 1: its stored frame is the viewed one)."""
     return ShardImage(
         jpeg=data,
@@ -679,7 +682,8 @@ def _stored_as_is(data: bytes, info: ImageInfo, phash: int | None = None) -> Sha
         orientation=info.orientation,
         source_width=info.width,
         source_height=info.height,
-        phash=phash,
+        phash=None if hashes is None else hashes.image,
+        crop_hashes=() if hashes is None else hashes.crops,
     )
 
 
@@ -865,6 +869,7 @@ def prepare_shard_image(
     transform: ImageTransform,
     max_pixels: int,
     perceptual: bool = False,
+    crops: bool = False,
 ) -> ShardImage:
     """The JPEG a shard stores for ``data`` under ``transform``, with one decode at most.
 
@@ -893,28 +898,40 @@ def prepare_shard_image(
 
     ``perceptual``: also the image's :func:`tio_data.core.perceptual_hash.phash`, from the
     pixels this decode gives (the stored image's when it is resized); only ``verify:
-    header`` then decodes what it would not (reduced, for the hash alone).
+    header`` then decodes what it would not (reduced, for the hash alone). ``crops`` (an
+    evaluation image): also its crops' hashes (``crop_hashes``), from the same pixels.
     """
+    hashing = _Hashing(perceptual, crops)
     viewed = scanned.oriented_size
     target = fitted_size(*viewed, transform.max_side) if transform.mode == "reencode" else viewed
     if _is_passthrough(scanned) and target == viewed:
-        return _verified_as_is(data, scanned, transform.verify, max_pixels, perceptual)
+        return _verified_as_is(data, scanned, transform.verify, max_pixels, hashing)
     if transform.mode == "passthrough":
-        out = _transformed(data, scanned, max_pixels, target, JPEG_QUALITY, "pillow", perceptual)
-        return out
+        return _transformed(data, scanned, max_pixels, target, JPEG_QUALITY, "pillow", hashing)
     if transform.codec != "pillow":
-        fast = _codec_transformed(data, scanned, max_pixels, target, transform, perceptual)
+        fast = _codec_transformed(data, scanned, max_pixels, target, transform, hashing)
         if fast is not None:
             return fast
     return _transformed(
-        data, scanned, max_pixels, target, transform.quality, transform.codec, perceptual
+        data, scanned, max_pixels, target, transform.quality, transform.codec, hashing
     )
 
 
+@dataclass(frozen=True)
+class _Hashing:
+    """Which perceptual hashes a decode also gives (:func:`prepare_shard_image`)."""
+
+    perceptual: bool = False
+    crops: bool = False
+
+    def of(self, im: Image.Image) -> PerceptualHashes | None:
+        return perceptual_hashes(im, crops=self.crops) if self.perceptual else None
+
+
 def _verified_as_is(
-    data: bytes, scanned: ImageInfo, verify: str, max_pixels: int, perceptual: bool = False
+    data: bytes, scanned: ImageInfo, verify: str, max_pixels: int, hashing: _Hashing
 ) -> ShardImage:
-    if verify == "header" and not perceptual:
+    if verify == "header" and not hashing.perceptual:
         _check_pixels(scanned.width, scanned.height, max_pixels)
         return _stored_as_is(data, scanned)
     reduce = 1 if verify == "full" else dct_reduction(scanned.width, scanned.height, 1, 1)
@@ -923,21 +940,23 @@ def _verified_as_is(
         _check_pixels(scanned.width, scanned.height, max_pixels)
         try:
             with _decoded(data, max_pixels, reduce=reduce, sha256=scanned.sha256) as (im, _):
-                hashed = phash(im)
+                hashed = hashing.of(im)
         except ImageError:
             hashed = None  # header: a corrupt image is stored anyway, only without a hash
         return _stored_as_is(data, scanned, hashed)
     with _decoded(data, max_pixels, reduce=reduce, sha256=scanned.sha256) as (im, info):
         _check_scanned(info, scanned)
-        hashed = phash(im) if perceptual else None
+        hashed = hashing.of(im)
     return _stored_as_is(data, info, hashed)
 
 
-def perceptual_hash_of(data: bytes, *, scanned: ImageInfo, max_pixels: int) -> int:
+def perceptual_hash_of(
+    data: bytes, *, scanned: ImageInfo, max_pixels: int, crops: bool = False
+) -> PerceptualHashes:
     """The :func:`~tio_data.core.perceptual_hash.phash` of an image that is not stored
-    (an evaluation image no output split draws): one decode, reduced for a JPEG (DECODE_SIDE),
-    in the viewed frame, converted as a stored image would be. :class:`ImageError` for bad
-    data, as :func:`prepare_shard_image`."""
+    (an evaluation image no output split draws), and its crops' with ``crops``: one decode,
+    reduced for a JPEG (DECODE_SIDE), in the viewed frame, converted as a stored image would
+    be. :class:`ImageError` for bad data, as :func:`prepare_shard_image`."""
     reduce = _hash_reduction(scanned) if scanned.format == "JPEG" else 1
     with _decoded(data, max_pixels, reduce=reduce, sha256=scanned.sha256) as (im, info):
         _check_scanned(info, scanned)
@@ -945,7 +964,7 @@ def perceptual_hash_of(data: bytes, *, scanned: ImageInfo, max_pixels: int) -> i
             view = _oriented(im, info.orientation)
         else:
             view = _to_rgb8(_oriented(im, info.orientation), data, info)
-        return phash(view)
+        return perceptual_hashes(view, crops=crops)
 
 
 def _hash_reduction(scanned: ImageInfo) -> int:
@@ -962,7 +981,7 @@ def _transformed(
     target: tuple[int, int],
     quality: int,
     codec: str,
-    perceptual: bool = False,
+    hashing: _Hashing,
 ) -> ShardImage:
     """Pillow's decode (DCT-scaled for a JPEG), orientation, colour, resize, ``codec``'s
     encode."""
@@ -973,8 +992,7 @@ def _transformed(
             reduce = 1  # not scaled (another format, or Pillow declined)
         rgb = _to_rgb8(_oriented(im, info.orientation), data, info)
     rgb = _resized(rgb, target, _covered(scanned, reduce))
-    hashed = phash(rgb) if perceptual else None
-    return _converted(jpeg_codec.encode(codec, rgb, quality), scanned, rgb, hashed)
+    return _converted(jpeg_codec.encode(codec, rgb, quality), scanned, rgb, hashing.of(rgb))
 
 
 def _codec_transformed(
@@ -983,7 +1001,7 @@ def _codec_transformed(
     max_pixels: int,
     target: tuple[int, int],
     transform: ImageTransform,
-    perceptual: bool = False,
+    hashing: _Hashing,
 ) -> ShardImage | None:
     """The codec's own decode of a YCbCr/gray JPEG, or None to leave the image to Pillow
     (another format or mode, or a JPEG the codec complains about)."""
@@ -998,7 +1016,7 @@ def _codec_transformed(
         return None
     rgb = _oriented(Image.fromarray(pixels), scanned.orientation)
     rgb = _resized(rgb, target, _covered(scanned, reduce))
-    hashed = phash(rgb) if perceptual else None
+    hashed = hashing.of(rgb)
     jpeg = jpeg_codec.encode(transform.codec, rgb, transform.quality)
     return _converted(jpeg, scanned, rgb, hashed)
 
@@ -1036,7 +1054,7 @@ def _resized(
 
 
 def _converted(
-    jpeg: bytes, scanned: ImageInfo, rgb: Image.Image, phash: int | None = None
+    jpeg: bytes, scanned: ImageInfo, rgb: Image.Image, hashes: PerceptualHashes | None = None
 ) -> ShardImage:
     viewed = scanned.oriented_size
     return ShardImage(
@@ -1050,7 +1068,8 @@ def _converted(
         orientation=scanned.orientation,
         source_width=viewed[0],
         source_height=viewed[1],
-        phash=phash,
+        phash=None if hashes is None else hashes.image,
+        crop_hashes=() if hashes is None else hashes.crops,
     )
 
 

@@ -70,6 +70,56 @@ def phash(im: Image.Image) -> int:
     return int.from_bytes(np.packbits(bits).tobytes(), "big")
 
 
+CROP_SHARES = (0.04, 0.08)
+"""Crops an evaluation image is also hashed at (a share of each side's length, at the 3 x 3
+anchors of :func:`crop_hashes`): a training copy cropped by a few percent is near one of
+them (README, "Near-copies", measures the recall per crop)."""
+CROP_MARGIN = 2
+"""A training image matches a crop's hash only within ``max_distance - CROP_MARGIN`` bits:
+each crop is one more chance for two distinct images to meet (the hashes have 32 set bits
+each, so distances are even: 2 is one step). On the demo's flat synthetic images a 4 % crop
+of an InViG test image came 6 bits from another InViG image without it."""
+_ANCHORS = (0.0, 0.5, 1.0)  # where the cut goes: all of it at the start, split, at the end
+
+
+def crop_hashes(im: Image.Image) -> tuple[int, ...]:
+    """The :func:`phash` of ``im`` cropped by each of :data:`CROP_SHARES` at 3 x 3 anchors
+    (18 hashes, in that order). A crop moves and scales what the 32 x 32 grid sees, which
+    the hash of the whole frame does not survive beyond ~2 %; hashing the evaluation side's
+    crops (not the training side's: there are fewer evaluation images) finds a cropped
+    copy within a few bits of the crop nearest to it. ``im`` is point-sampled to at most
+    twice :data:`_SAMPLE` a side in gray once, and the crops are cut from that."""
+    w, h = im.size
+    side = 2 * _SAMPLE
+    if w > side or h > side:
+        im = im.resize((min(w, side), min(h, side)), Image.Resampling.NEAREST)
+    if im.mode != "L":
+        im = im.convert("L")
+    w, h = im.size
+    out = []
+    for share in CROP_SHARES:
+        cw, ch = w * share, h * share  # pixels cut off the width and the height
+        for fx in _ANCHORS:
+            for fy in _ANCHORS:
+                left, top = cw * fx, ch * fy
+                box = (round(left), round(top), round(w - cw + left), round(h - ch + top))
+                out.append(phash(im.crop(box)))
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class PerceptualHashes:
+    """An image's hash and, for an evaluation image, its crops' (:func:`crop_hashes`)."""
+
+    image: int
+    crops: tuple[int, ...] = ()
+
+
+def perceptual_hashes(im: Image.Image, *, crops: bool) -> PerceptualHashes:
+    """:func:`phash` of ``im``, and :func:`crop_hashes` when ``crops``."""
+    return PerceptualHashes(phash(im), crop_hashes(im) if crops else ())
+
+
 def hamming(a: int, b: int) -> int:
     """Bits in which two hashes differ."""
     return (a ^ b).bit_count()

@@ -123,6 +123,10 @@ class NearDuplicates(StrictModel):
     evaluation_not_hashed: int = Field(
         description="evaluation images whose decode failed: compared by id and bytes only"
     )
+    evaluation_hashes: int = Field(
+        description="hashes the evaluation images were compared by: each image's, and its "
+        "crops' (leakage.crops)"
+    )
     pairs: int = Field(description="(training image, evaluation image) pairs within the distance")
     training_images_matched: int
     records: dict[str, int] = Field(

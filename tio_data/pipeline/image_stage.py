@@ -66,6 +66,7 @@ INDEX_SCHEMA = pa.schema(
         ("orientation", pa.int8()),
         ("phash", pa.uint64()),  # perceptual hash; null when near_duplicates is off
         ("hash_only", pa.bool_()),  # an evaluation image hashed, not stored (no pack)
+        ("phash_crops", pa.list_(pa.uint64())),  # an evaluation image's crops' hashes
     ]
 )
 
@@ -74,7 +75,8 @@ def list_wanted(ctx: BuildContext, a: Analysis) -> int:
     """Write ``wanted.arrow`` from the pools of ``a`` (the plan's own analysis), once: a
     rerun reuses it; returns the number of tasks. The pools' images come first (sha256
     order), then, for the near-copy check, the evaluation images that are not among them
-    (``hash_only``: hashed, not stored).
+    (``hash_only``: hashed, not stored); ``evaluation`` marks every evaluation image (its
+    crops are hashed too: ``leakage.crops``).
 
     The driver lists the work (``wanted.arrow``: one row per distinct image, the first record
     that shows it giving the path, sorted by sha256); the tasks are fixed slices of that list
@@ -94,15 +96,16 @@ def list_wanted(ctx: BuildContext, a: Analysis) -> int:
             ctx, a, {s: [r for (_, x), r in pools.items() if x == s] for s in a.sources}
         )
         stored = stored.append_column("hash_only", pa.array(np.zeros(stored.num_rows, bool)))
-        parts = [stored]
+        evaluated = stored.schema.empty_table().drop_columns(["hash_only"])
         if ctx.recipe.leakage.near_duplicates != "off":
-            only = _distinct_images(
+            evaluated = _distinct_images(
                 ctx, a, {s: [evaluation_rows(a, ctx.recipe.train_split, s)] for s in a.sources}
             )
-            only = only.filter(
-                pc.invert(pc.is_in(only.column("image_sha256"), stored.column("image_sha256")))
-            )
-            parts.append(only.append_column("hash_only", pa.array(np.ones(only.num_rows, bool))))
+        shas = evaluated.column("image_sha256")
+        parts = [stored.append_column("evaluation", pc.is_in(stored.column("image_sha256"), shas))]
+        only = evaluated.filter(pc.invert(pc.is_in(shas, stored.column("image_sha256"))))
+        only = only.append_column("hash_only", pa.array(np.ones(only.num_rows, bool)))
+        parts.append(only.append_column("evaluation", pa.array(np.ones(only.num_rows, bool))))
         wd.images_wanted.parent.mkdir(parents=True, exist_ok=True)
         write_arrow(wd.images_wanted, pa.concat_tables(parts).combine_chunks())
     n = read_arrow(wd.images_wanted).num_rows
@@ -175,13 +178,14 @@ def run_image_task(ctx: BuildContext, index: int) -> int:
         for w in wanted.to_pylist():
             sha = w["image_sha256"]
             hash_only = bool(w["hash_only"])
+            crops = bool(w["evaluation"]) and ctx.recipe.leakage.crops
             try:
                 data, scanned = _read_checked(ctx, w)
                 if hash_only:
                     max_pixels = ctx.recipe.limits.max_image_pixels
-                    rows.append(_hashed_only(sha, data, scanned, max_pixels))
+                    rows.append(_hashed_only(sha, data, scanned, max_pixels, crops))
                     continue
-                shard = _prepare(ctx, w, data, scanned, transform)
+                shard = _prepare(ctx, w, data, scanned, transform, crops)
             except ImageError as err:
                 rows.append(_refused(sha, err, hash_only))
                 continue
@@ -205,6 +209,7 @@ def run_image_task(ctx: BuildContext, index: int) -> int:
                     "orientation": shard.orientation,
                     "phash": shard.phash,
                     "hash_only": False,
+                    "phash_crops": list(shard.crop_hashes) if crops else None,
                 }
             )
             offset += len(shard.jpeg)
@@ -243,15 +248,18 @@ def _prepare(
     data: bytes,
     scanned: ImageInfo,
     transform: ImageTransform,
+    crops: bool,
 ) -> ShardImage:
     """One wanted image prepared for the shards (with its perceptual hash unless the
-    recipe turns near-copies off); an :class:`ImageError` when it cannot be."""
+    recipe turns near-copies off, and its crops' for an evaluation image); an
+    :class:`ImageError` when it cannot be."""
     shard = prepare_shard_image(
         data,
         scanned=scanned,
         transform=transform,
         max_pixels=ctx.recipe.limits.max_image_pixels,
         perceptual=ctx.recipe.leakage.near_duplicates != "off",
+        crops=crops,
     )
     oriented = (w["image_width"], w["image_height"])
     if (shard.source_width, shard.source_height) != oriented:
@@ -263,11 +271,14 @@ def _prepare(
     return shard
 
 
-def _hashed_only(sha: str, data: bytes, scanned: ImageInfo, max_pixels: int) -> dict[str, Any]:
+def _hashed_only(
+    sha: str, data: bytes, scanned: ImageInfo, max_pixels: int, crops: bool
+) -> dict[str, Any]:
     """The index row of an evaluation image hashed for the near-copy check alone."""
     row: dict[str, Any] = dict.fromkeys(INDEX_SCHEMA.names)
-    value = perceptual_hash_of(data, scanned=scanned, max_pixels=max_pixels)
-    row.update(source_sha256=sha, ok=True, phash=value, hash_only=True)
+    hashes = perceptual_hash_of(data, scanned=scanned, max_pixels=max_pixels, crops=crops)
+    row.update(source_sha256=sha, ok=True, phash=hashes.image, hash_only=True)
+    row["phash_crops"] = list(hashes.crops) if crops else None
     return row
 
 
@@ -352,7 +363,7 @@ class StoredImages:
         for r in rows.to_pylist():
             if not r["ok"] or r["hash_only"]:  # a bug if a sample asks for it
                 continue
-            del r["ok"], r["code"], r["message"], r["phash"], r["hash_only"]
+            del r["ok"], r["code"], r["message"], r["phash"], r["hash_only"], r["phash_crops"]
             self._by_sha[r["source_sha256"]] = StoredImage(**r)
         self._packs: dict[int, int] = {}
 

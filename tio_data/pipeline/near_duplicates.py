@@ -1,8 +1,9 @@
 """Near-copies of evaluation images among the training records, before the draw.
 
 The image stage gave every distinct image its 64-bit perceptual hash (training pools, and
-the evaluation images: ``hash_only`` when no split draws them). Here the distinct training
-images are compared with the distinct evaluation images by Hamming distance through
+the evaluation images: ``hash_only`` when no split draws them), and each evaluation image
+its crops' hashes too. Here the distinct training images are compared with the distinct
+evaluation images (the nearest of an image's hashes) by Hamming distance through
 :class:`tio_data.core.perceptual_hash.HammingIndex` (multi-index hashing, never all pairs).
 A training record whose image is within ``leakage.max_distance`` of an evaluation image is
 a near-copy: with ``near_duplicates: exclude`` it leaves the training pools before
@@ -20,7 +21,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from tio_data.core.perceptual_hash import HammingIndex
+from tio_data.core.perceptual_hash import CROP_MARGIN, HammingIndex
 from tio_data.io.files import atomic_write_text
 from tio_data.outputs.manifest import NearDuplicates, NearImage, NearPair
 from tio_data.pipeline.context import BuildContext
@@ -44,17 +45,43 @@ class NearCopies:
         return self.rows.get(source) if self.exclude else None
 
 
-def _hashes(ctx: BuildContext) -> dict[str, int] | None:
-    """source sha256 -> perceptual hash of every image hashed; None without an image stage."""
+def _hashes(ctx: BuildContext) -> dict[str, list[int]] | None:
+    """source sha256 -> perceptual hashes of every image hashed (the image's, then its
+    crops' for an evaluation image); None without an image stage."""
     path = ctx.workdir.image_index
     if not path.exists():
         return None
-    t = read_arrow(path).select(["source_sha256", "ok", "phash"])
+    t = read_arrow(path).select(["source_sha256", "ok", "phash", "phash_crops"])
     t = t.filter(t.column("ok"))
     t = t.filter(pc.is_valid(t.column("phash")))
-    return dict(
-        zip(t.column("source_sha256").to_pylist(), t.column("phash").to_pylist(), strict=True)
-    )
+    return {
+        sha: [image, *(crops or ())]
+        for sha, image, crops in zip(
+            t.column("source_sha256").to_pylist(),
+            t.column("phash").to_pylist(),
+            t.column("phash_crops").to_pylist(),
+            strict=True,
+        )
+    }
+
+
+def _nearest_pairs(
+    hashes: dict[str, list[int]], train_shas: list[str], eval_shas: list[str], distance: int
+) -> list[tuple[int, str, str]]:
+    """(distance, training sha256, evaluation sha256) of every pair within ``distance`` of
+    the evaluation image's own hash or within ``distance - CROP_MARGIN`` of one of its
+    crops' (the nearest giving the distance); sorted."""
+    owner = np.array([i for i, h in enumerate(eval_shas) for _ in hashes[h]], np.int64)
+    is_crop = np.array([k > 0 for h in eval_shas for k in range(len(hashes[h]))], bool)
+    indexed = np.array([x for h in eval_shas for x in hashes[h]], np.uint64)
+    queries = np.array([hashes[h][0] for h in train_shas], np.uint64)
+    nearest: dict[tuple[int, int], int] = {}
+    for m in HammingIndex(indexed, distance).search(queries):
+        if is_crop[m.indexed] and m.distance > distance - CROP_MARGIN:
+            continue
+        key = (m.query, int(owner[m.indexed]))
+        nearest[key] = min(m.distance, nearest.get(key, m.distance))
+    return sorted((d, train_shas[q], eval_shas[e]) for (q, e), d in nearest.items())
 
 
 def _first_rows(a: Analysis, rows: dict[str, np.ndarray]) -> dict[str, tuple[str, int]]:
@@ -86,9 +113,7 @@ def find_near_copies(
     train_shas = sorted(h for h in train_first if h in hashes)
     eval_all = sorted(eval_first)
     eval_shas = [h for h in eval_all if h in hashes]
-    index = HammingIndex(np.array([hashes[h] for h in eval_shas], np.uint64), spec.max_distance)
-    matches = index.search(np.array([hashes[h] for h in train_shas], np.uint64))
-    pairs = sorted((m.distance, train_shas[m.query], eval_shas[m.indexed]) for m in matches)
+    pairs = _nearest_pairs(hashes, train_shas, eval_shas, spec.max_distance)
     near = pa.array(sorted({t for _, t, _ in pairs}), pa.string())
     rows = dict(empty)
     for source in a.sources:
@@ -107,6 +132,7 @@ def find_near_copies(
         training_images=len(train_shas),
         evaluation_images=len(eval_shas),
         evaluation_not_hashed=len(eval_all) - len(eval_shas),
+        evaluation_hashes=sum(len(hashes[h]) for h in eval_shas),
         pairs=len(pairs),
         training_images_matched=len(near),
         records={s: int(rows[s].sum()) for s in a.sources},
