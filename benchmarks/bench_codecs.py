@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import io
 import json
-import random
 import statistics
 import time
 from collections.abc import Callable
@@ -48,8 +47,8 @@ from tio_data.core.images import (
     inspect_image,
     prepare_shard_image,
 )
-from tio_data.demo.photos import DemoImages, Family, render_photo
-from tio_data.demo.scene import _ImageSpec
+from tio_data.demo.photos import Family
+from tio_data.demo.photos import photo_set as demo_photo_set
 from tio_data.io import jpeg_codec
 
 MAX_SIDE = 512
@@ -58,17 +57,8 @@ MAX_PIXELS = 100_000_000
 
 
 def photo_set(family: Family, n: int, seed: int) -> list[bytes]:
-    """``n`` photo-like JPEGs of ``family`` at the sizes ``DemoImages`` draws for it."""
-    images = DemoImages(style="photo")
-    rng = random.Random(f"{seed}:bench_codecs:{family}")
-    out = []
-    for i in range(n):
-        width, height = images.size(rng, family)
-        spec = _ImageSpec(
-            key=str(i), rel_path=f"{family}/{i}.jpg", width=width, height=height, objects=()
-        )
-        out.append(render_photo(spec, seed, images, family))
-    return out
+    """``n`` photo-like JPEGs of ``family`` (:func:`tio_data.demo.photos.photo_set`)."""
+    return demo_photo_set(family, n, seed, "bench_codecs")
 
 
 def _turbo() -> object | None:

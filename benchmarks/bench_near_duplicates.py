@@ -57,8 +57,8 @@ from tio_data.core.perceptual_hash import (
     hamming,
     popcount64,
 )
-from tio_data.demo.photos import DemoImages, Family, render_photo
-from tio_data.demo.scene import _ImageSpec
+from tio_data.demo.photos import Family
+from tio_data.demo.photos import photo_set as demo_photo_set
 
 MAX_PIXELS = 100_000_000
 DISTANCES = (4, 6, 8, 10, 12)
@@ -66,17 +66,8 @@ COPY_QUALITY = 90
 
 
 def photo_set(family: Family, n: int, seed: int) -> list[bytes]:
-    """``n`` photo-like JPEGs of ``family`` at the sizes ``DemoImages`` draws for it."""
-    images = DemoImages(style="photo")
-    rng = random.Random(f"{seed}:bench_near_duplicates:{family}")
-    out = []
-    for i in range(n):
-        width, height = images.size(rng, family)
-        spec = _ImageSpec(
-            key=str(i), rel_path=f"{family}/{i}.jpg", width=width, height=height, objects=()
-        )
-        out.append(render_photo(spec, seed, images, family))
-    return out
+    """``n`` photo-like JPEGs of ``family`` (:func:`tio_data.demo.photos.photo_set`)."""
+    return demo_photo_set(family, n, seed, "bench_near_duplicates")
 
 
 def _jpeg(im: Image.Image, quality: int = COPY_QUALITY) -> bytes:

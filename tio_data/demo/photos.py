@@ -239,6 +239,21 @@ def render_photo(spec: _ImageSpec, seed: int, images: DemoImages, family: Family
     return buf.getvalue()
 
 
+def photo_set(family: Family, n: int, seed: int, salt: str) -> list[bytes]:
+    """``n`` photo-like JPEGs of ``family`` at the sizes :class:`DemoImages` draws for it,
+    with no objects: the benchmarks' realistic images (``salt`` names the set)."""
+    images = DemoImages(style="photo")
+    rng = random.Random(f"{seed}:{salt}:{family}")
+    out = []
+    for i in range(n):
+        width, height = images.size(rng, family)
+        spec = _ImageSpec(
+            key=str(i), rel_path=f"{family}/{i}.jpg", width=width, height=height, objects=()
+        )
+        out.append(render_photo(spec, seed, images, family))
+    return out
+
+
 def _paste_shape(rng: random.Random, img: Image.Image, bank: _Bank) -> None:
     w, h = img.size
     sw = rng.randint(max(4, w // 40), max(8, w // 3))
