@@ -233,6 +233,30 @@ def test_tasks_in_flight_are_stopped_after_a_failure(ray_address: str, tmp_path:
     assert list(tmp_path.iterdir()) == []
 
 
+def _write_marker(ctx: str, index: int) -> int:
+    Path(ctx, f"ran-{index}").write_text("ran")
+    return 1
+
+
+def test_a_task_started_after_the_gate_closed_does_nothing(
+    ray_address: str, tmp_path: Path
+) -> None:
+    """The race a cancellation cannot close (a task Ray starts after the driver cancelled
+    it): the driver closes the run's gate first, and a task that starts then writes
+    nothing."""
+    from tio_data.pipeline.executors.ray import _gate_class
+
+    with executor_session(RAY2):
+        gate = _gate_class(ray).remote()
+        run = ray.remote(num_cpus=1)(_run_task)
+        env = output_environment()
+        assert ray.get(run.remote(_write_marker, str(tmp_path), 0, env, gate)) == 1
+        ray.get(gate.close.remote())
+        assert ray.get(run.remote(_write_marker, str(tmp_path), 1, env, gate)) == 0
+        ray.kill(gate)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ran-0"]
+
+
 def _die_on_first_attempt(ctx: str, index: int) -> int:
     attempt = Path(ctx, f"attempt-{index}")
     if not attempt.exists():

@@ -167,25 +167,55 @@ def run_on_ray(
         task = ray.remote(num_cpus=1, max_retries=MAX_RETRIES, retry_exceptions=False)(_run_task)
         ctx_ref = ray.put(ctx)
         environment = output_environment()
+        gate = _gate_class(ray).remote()
         in_flight: dict[Any, int] = {}  # ObjectRef -> task index
         submitted = 0
         try:
             while submitted < n_tasks or in_flight:
                 while submitted < n_tasks and len(in_flight) < spec.workers:
-                    in_flight[task.remote(fn, ctx_ref, submitted, environment)] = submitted
+                    ref = task.remote(fn, ctx_ref, submitted, environment, gate)
+                    in_flight[ref] = submitted
                     submitted += 1
                 (ref,), _ = ray.wait(list(in_flight), num_returns=1)
                 index = in_flight.pop(ref)
                 advance(_result(ray, ref, f"{desc} task {index}"))
         finally:
-            _stop(ray, list(in_flight))
+            _stop(ray, list(in_flight), gate)
+            ray.kill(gate)
+
+
+@cache
+def _gate_class(ray: ModuleType) -> Any:
+    """The actor class of a run's gate: open while the run goes on, closed by the driver
+    before it cancels the tasks in flight after a failure. A task checks it before it
+    starts, so one that Ray starts after the cancellation (a task between its lease and its
+    start when ``ray.cancel`` came, or one resubmitted after its worker was killed) does
+    nothing; one that had started is killed by the forced cancel."""
+
+    @ray.remote(num_cpus=0, max_restarts=0)
+    class Gate:
+        def __init__(self) -> None:
+            self.open = True
+
+        def close(self) -> None:
+            self.open = False
+
+        def is_open(self) -> bool:
+            return self.open
+
+    return Gate
 
 
 def _run_task(
-    fn: TaskFn, ctx: Any, index: int, driver_environment: tuple[tuple[str, str | None], ...]
+    fn: TaskFn,
+    ctx: Any,
+    index: int,
+    driver_environment: tuple[tuple[str, str | None], ...],
+    gate: Any = None,
 ) -> int:
     """One task on a Ray worker, after checking that the node has the driver's versions
-    of what shapes the output: with others it would write other bytes."""
+    of what shapes the output (with others it would write other bytes) and that the run
+    has not been stopped (:func:`_gate_class`: then it returns at once, writing nothing)."""
     here = dict(output_environment())
     for name, version in driver_environment:
         if here.get(name) != version:
@@ -200,6 +230,8 @@ def _run_task(
                 f", the driver {version or 'not installed'}: every node must run the driver's "
                 f"code and versions ({fix})"
             )
+    if gate is not None and not _import_ray().get(gate.is_open.remote()):
+        return 0
     return fn(ctx, index)
 
 
@@ -226,11 +258,13 @@ def _result(ray: ModuleType, ref: Any, what: str) -> int:
         ) from exc
 
 
-def _stop(ray: ModuleType, refs: list[Any]) -> None:
-    """Cancel the tasks still in flight and wait until they have stopped, so that no
-    task writes into OUT once the driver handles a failure (and deletes temporaries)."""
+def _stop(ray: ModuleType, refs: list[Any], gate: Any) -> None:
+    """Close the gate, cancel the tasks still in flight and wait until they have stopped,
+    so that no task writes into OUT once the driver handles a failure (and deletes
+    temporaries)."""
     if not refs:
         return
+    ray.get(gate.close.remote())
     for ref in refs:
         ray.cancel(ref, force=True)
     ray.wait(refs, num_returns=len(refs), timeout=STOP_WAIT_SECONDS)
