@@ -8,7 +8,7 @@ import re
 from collections import Counter
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from pydantic import BaseModel
 from pydantic_core import PydanticSerializationError
@@ -257,3 +257,28 @@ def test_safe_detail_always_serializes(text: str, max_chars: int) -> None:
     assert len(out.splitlines()) <= 1
     assert len(out) <= max_chars + len(f"… ({len(text)} chars)")
     _Detail(detail=out).model_dump_json()
+
+
+@SETTINGS
+@given(st.text(alphabet=st.sampled_from("ab <>_BIN0159\t\r\n\x00\x7f\x1b"), max_size=24))
+@example("<BIN_12> left")
+@example("a\r\nb\x00<bin_3>")
+@example("plain words")
+def test_the_ascii_fast_path_gives_what_the_rules_give(value: str) -> None:
+    """ASCII text skips rules 2-4 when it has no control character: the same text, the
+    same counters and the same verdict on location tokens as the rules applied in turn."""
+    from tio_data.core import text as text_module
+
+    fast: Counter[str] = Counter()
+    slow: Counter[str] = Counter()
+    try:
+        got: str | None = clean_text(value, field="f", counters=fast)
+    except TextError as err:
+        got = err.code
+    try:
+        text_module._check_surrogates(value, "f")
+        expected: str | None = text_module._normalize(value, slow)
+        text_module._check_location_tokens(expected, "f")
+    except TextError as err:
+        expected = err.code
+    assert got == expected and fast == slow

@@ -608,10 +608,13 @@ class RawObject:
 def _display_path(ctx: ReadContext, path: Path) -> str:
     """Relative to the sources root, so records and rejects do not depend on where the
     sources live; an image folder the recipe puts outside the root stays absolute."""
-    root = ctx.real_sources_root
-    if path.is_relative_to(root):
+    root, text = os.fspath(ctx.real_sources_root), os.fspath(path)
+    prefix = root if root.endswith("/") else root + "/"
+    if text.startswith(prefix):  # path.relative_to(root), without building Path objects
+        return text[len(prefix) :]
+    if path.is_relative_to(root):  # the root itself
         return path.relative_to(root).as_posix()
-    return str(path)
+    return text
 
 
 def check_image(ctx: ReadContext, *, path: Path | None, embedded_sha256: str | None) -> ImageInfo:

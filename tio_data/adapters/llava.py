@@ -252,12 +252,14 @@ class LlavaAdapter(Adapter):
             coco_file_name("train2014", number),
             coco_file_name("val2014", number),
         ]
-        paths = [self.image_file(c) for c in candidates]
-        for path in paths:
+        first = None
+        for candidate in candidates:  # each confined, so a link out fails as it is met
+            path = self.image_file(candidate)
             if path.exists():
                 return path
+            first = first or path
         if global_id is None:
-            return paths[0]
+            return first
         raise RecordError(
             "image_missing", f"image file not found as any of {', '.join(candidates)}"
         )

@@ -21,6 +21,7 @@ _LINE_BREAK_RE = re.compile("\r\n|[\n\r\t\v\f\x85\u2028\u2029]")
 # Rule 4: C0 minus \t \n \v \f \r, DEL, C1 minus NEL (U+0085).
 _CONTROL_RE = re.compile("[\x00-\x08\x0e-\x1f\x7f\x80-\x84\x86-\x9f]")
 _SURROGATE_RE = re.compile("[\ud800-\udfff]")
+_ASCII_CONTROL_RE = re.compile("[\x00-\x1f\x7f]")  # every ASCII character rules 3-4 touch
 # Rule 5: \d as in TiO's lenient reader (Unicode digits: int() accepts them too).
 _LOCATION_TOKEN_RE = re.compile(r"<bin_\d+>")
 
@@ -85,6 +86,12 @@ def clean_text(value: object, *, field: str, counters: Counter[str]) -> str:
     """
     if not isinstance(value, str):
         raise TextError("record_invalid", f"{field} must be a string, got {type(value).__name__}")
+    if value.isascii() and _ASCII_CONTROL_RE.search(value) is None:
+        # the common case, the same result: no surrogate, nothing rules 3-4 change, and
+        # a location token needs a "<"
+        if "<" in value:
+            _check_location_tokens(value, field)
+        return value
     _check_surrogates(value, field)
     text = _normalize(value, counters)
     _check_location_tokens(text, field)

@@ -94,7 +94,7 @@ def confine(
         raise UnsafePathError(f"a path must be a string, got {type(relative).__name__}")
     if "\x00" in relative:
         raise UnsafePathError("the path contains a NUL character")
-    if relative.startswith(("/", "\\")) or Path(relative).is_absolute():
+    if relative.startswith(("/", "\\")) or os.path.isabs(relative):
         raise UnsafePathError(f"absolute path {relative!r} in a record")
     if real_dirs is None:
         resolved = os.path.realpath(base / relative)
