@@ -6,6 +6,7 @@ floats everywhere here. The JSON Schemas in ``schemas/`` are generated from thes
 
 from __future__ import annotations
 
+import hashlib
 import re
 from typing import Annotated, Literal
 
@@ -20,6 +21,8 @@ Speaker = Literal["human", "agent"]
 PixelXYXY = tuple[float, float, float, float]
 
 _KEY_UNSAFE = re.compile(r"[^A-Za-z0-9_-]+")
+_KEY_SAFE = re.compile(r"[A-Za-z0-9_](?:[A-Za-z0-9_-]*[A-Za-z0-9_])?")  # kept as it is
+_KEY_HASHED = re.compile(r"-h[0-9a-f]{16}$")  # the marker of a hashed form
 
 
 def safe_key_part(value: object) -> str:
@@ -42,12 +45,8 @@ def safe_key_part(value: object) -> str:
       e.g. all-CJK ids, which all have the safe form ``x``); accepted. (32 bits would not
       do: 100k such ids would collide with probability 0.7.)
     """
-    import hashlib  # local: the rest of the module does not need it
-
     raw = str(value)
-    if re.fullmatch(r"[A-Za-z0-9_](?:[A-Za-z0-9_-]*[A-Za-z0-9_])?", raw) and not re.search(
-        r"-h[0-9a-f]{16}$", raw
-    ):
+    if _KEY_SAFE.fullmatch(raw) and not _KEY_HASHED.search(raw):
         return raw
     safe = _KEY_UNSAFE.sub("-", raw).strip("-") or "x"
     digest = hashlib.blake2b(raw.encode("utf-8", "surrogatepass"), digest_size=8).hexdigest()
@@ -112,6 +111,13 @@ class Utterance(FrozenModel):
     text: str
 
 
+def _utterance(speaker: Speaker, text: str) -> Utterance:
+    """An :class:`Utterance` of a validated record's own text: built without validating
+    again (the record's fields already are a speaker's text), a few microseconds less per
+    line on the write stage's hot path."""
+    return Utterance.model_construct(speaker=speaker, text=text)
+
+
 class _Record(FrozenModel):
     """What every record kind has: where it is from, which image, and its id.
 
@@ -166,7 +172,7 @@ class ReferringExpression(_Record):
     expressions: list[str] = Field(min_length=1)
 
     def utterances(self) -> list[Utterance]:
-        return [Utterance(speaker="human", text=e) for e in self.expressions]
+        return [_utterance("human", e) for e in self.expressions]
 
 
 class DialogRound(FrozenModel):
@@ -184,9 +190,9 @@ class VisualDialog(_Record):
     def utterances(self) -> list[Utterance]:
         out = []
         for r in self.rounds:
-            out.append(Utterance(speaker="agent", text=r.question))
+            out.append(_utterance("agent", r.question))
             if r.answer is not None:
-                out.append(Utterance(speaker="human", text=r.answer))
+                out.append(_utterance("human", r.answer))
         return out
 
 
@@ -197,7 +203,7 @@ class Caption(_Record):
     caption: str
 
     def utterances(self) -> list[Utterance]:
-        return [Utterance(speaker="agent", text=self.caption)]
+        return [_utterance("agent", self.caption)]
 
 
 class Conversation(_Record):
