@@ -16,8 +16,15 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from tio_data.errors import InputDriftError
-from tio_data.io.json_documents import MAX_DEPTH, BadJsonItem, JsonItem, iter_json_items
+from tio_data.io.json_documents import (
+    MAX_DEPTH,
+    BadJsonItem,
+    JsonItem,
+    SkippedJsonItem,
+    iter_json_items,
+)
 from tio_data.io.readers import BadItem
+from tio_data.io.safe_io import LastFileMemo
 
 
 def summary(items: list) -> list[tuple]:
@@ -176,6 +183,12 @@ def test_items_equal_json_loads_at_every_chunk_size(
     assert all(isinstance(i, JsonItem) for i in got)
     want = [("data.dialogs.item", i, v) for i, v in enumerate(json.loads(dump(items)))]
     assert [(i.prefix, i.index, i.value) for i in got] == [*want, ("z", 0, before)]
+    # a scan part's share: the others' items are skipped, not parsed, at the same indexes
+    got = list(iter_json_items(path, "data.dialogs.item", chunk=chunk, owns=lambda i: i % 2))
+    assert [
+        (i.index, None if isinstance(i, SkippedJsonItem) else i.value) for i in got
+    ] == [(i, v if i % 2 else None) for _, i, v in want]
+    assert all(isinstance(i, SkippedJsonItem) == (i.index % 2 == 0) for i in got)
 
 
 @pytest.mark.parametrize("chunk", [1, 7, 1 << 20])
@@ -286,3 +299,54 @@ def test_no_array_at_the_path_is_a_drift(tmp_path: Path, text: str, message: str
         list(iter_json_items(path, "annotations.item", name="the/rel.json"))
     path.write_text('{"annotations": []}')
     assert list(iter_json_items(path, "annotations.item")) == []
+
+
+@pytest.mark.parametrize("chunk", [1, 7, 1 << 20])
+def test_the_items_another_part_owns_are_skipped_whatever_they_hold(
+    tmp_path: Path, chunk: int
+) -> None:
+    """A bad item another part owns is that part's to report: skipped here, not parsed;
+    a document broken after it is still every part's one bad item, at its position."""
+    path = tmp_path / "d.json"
+    path.write_bytes(b'[{"a": 1}, {"n": 1e400}, {"t": "\\ud800"}, {"a": [[[[2]]]]}, {"cut": ')
+    mine = list(iter_json_items(path, "item", chunk=chunk, owns=lambda i: i in (0, 3)))
+    assert [type(i).__name__ for i in mine] == [
+        "JsonItem", "SkippedJsonItem", "SkippedJsonItem", "JsonItem", "BadJsonItem"
+    ]
+    assert mine[3].value == {"a": [[[[2]]]]} and (mine[4].row, mine[4].prefix) == (4, None)
+    theirs = list(iter_json_items(path, "item", chunk=chunk, owns=lambda i: i in (1, 2)))
+    assert [(type(i).__name__, getattr(i, "reason", None)) for i in theirs] == [
+        ("SkippedJsonItem", None),
+        ("BadJsonItem", "number_out_of_range"),
+        ("BadJsonItem", "text_invalid"),
+        ("SkippedJsonItem", None),
+        ("BadJsonItem", mine[4].reason),
+    ]
+
+
+def test_a_file_memo_computes_once_per_file_identity(tmp_path: Path) -> None:
+    """Two reads of an unchanged file compute once; an edit (another size or mtime), another
+    file or another extra key computes again; a file written just now is not kept."""
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.write_text("one")
+    b.write_text("two")
+    old = time.time() - 60
+    os.utime(a, (old, old))
+    os.utime(b, (old, old))
+    memo: LastFileMemo[str] = LastFileMemo()
+    calls: list[str] = []
+
+    def compute(path: Path) -> str:
+        calls.append(path.name)
+        return path.read_text()
+
+    assert memo.get(a, 1, lambda: compute(a)) == "one"
+    assert memo.get(a, 1, lambda: compute(a)) == "one"
+    assert memo.get(a, 2, lambda: compute(a)) == "one"
+    assert memo.get(b, 2, lambda: compute(b)) == "two"
+    assert calls == ["a", "a", "b"]
+    b.write_text("three")  # racy: kept by no one
+    assert memo.get(b, 2, lambda: compute(b)) == "three"
+    assert memo.get(b, 2, lambda: compute(b)) == "three"
+    assert calls == ["a", "a", "b", "b", "b"]
+    assert memo.get(tmp_path / "missing", 2, lambda: "computed") == "computed"

@@ -34,8 +34,9 @@ from tio_data.core.paper import PaperRow
 from tio_data.core.schema import DialogRound, Provenance, Reject, VisualDialog
 from tio_data.core.text import clean_text, safe_detail
 from tio_data.errors import InputDriftError, TioDataError
-from tio_data.io.json_documents import BadJsonItem, JsonItem, iter_json_items
+from tio_data.io.json_documents import BadJsonItem, JsonItem, SkippedJsonItem, iter_json_items
 from tio_data.io.readers import BadItem
+from tio_data.io.safe_io import LastFileMemo
 
 _FILE_RE = re.compile(r"^visdial_1\.0_(train|val|test)\.json$")
 # The top-level "split" of each file, as the real files spell it (val2018, test2018).
@@ -59,6 +60,24 @@ class _Texts:
     questions: list[Any]
     answers: list[Any]
     problem: str | None
+
+
+def _read_texts(f: InputFile, limit: int) -> _Texts:
+    prefixes = ("data.questions.item", "data.answers.item")
+    lists: dict[str, list[Any]] = {prefix: [] for prefix in prefixes}
+    problem = None
+    for item in iter_json_items(f.path, prefixes, max_item_bytes=limit, name=f.rel):
+        if isinstance(item, JsonItem):
+            lists[item.prefix].append(item.value)
+        elif isinstance(item, BadJsonItem) and item.prefix is not None:
+            # one bad string: the dialogs that use it are rejected, not the file
+            lists[item.prefix].append(_Unreadable(item.reason, item.detail))
+        elif problem is None:
+            problem = f"{item.reason}: {item.detail}"
+    return _Texts(lists[prefixes[0]], lists[prefixes[1]], problem)
+
+
+_TEXTS: LastFileMemo[_Texts] = LastFileMemo()  # per process: a file's scan parts share it
 
 
 @dataclass(frozen=True)
@@ -210,12 +229,16 @@ class VisDialAdapter(Adapter):
         texts = self._texts(f, ctx)
         read = 0
         items = iter_json_items(
-            f.path, "data.dialogs.item", max_item_bytes=ctx.limits.max_record_bytes, name=f.rel
+            f.path,
+            "data.dialogs.item",
+            max_item_bytes=ctx.limits.max_record_bytes,
+            name=f.rel,
+            owns=f.owns,  # the other parts' dialogs are walked over, not parsed
         )
         for item in items:
             read += 1
             index = item.row if isinstance(item, BadItem) else item.index
-            if not f.owns(index or 0):
+            if isinstance(item, SkippedJsonItem) or not f.owns(index or 0):
                 continue
             if isinstance(item, BadJsonItem):
                 peek = partial(self._image_peek, item.value, f.split)
@@ -258,7 +281,8 @@ class VisDialAdapter(Adapter):
 
     @staticmethod
     def _texts(f: InputFile, ctx: ReadContext) -> _Texts:
-        """Both string lists, whatever their place in the document (one pass each).
+        """Both string lists, whatever their place in the document, in one pass; once
+        per process for all the parts of a file (:data:`_TEXTS`).
 
         The lists are held whole, so what bounds their memory is the file, not a per-item
         limit: their items are read with the file's size as the limit. (That also keeps
@@ -269,20 +293,7 @@ class VisDialAdapter(Adapter):
             limit = max(ctx.limits.max_record_bytes, f.path.stat().st_size)
         except OSError:  # the list pass reports the unreadable file
             limit = ctx.limits.max_record_bytes
-        lists: list[list[Any]] = []
-        problem = None
-        for prefix in ("data.questions.item", "data.answers.item"):
-            values: list[Any] = []
-            for item in iter_json_items(f.path, prefix, max_item_bytes=limit, name=f.rel):
-                if isinstance(item, JsonItem):
-                    values.append(item.value)
-                elif isinstance(item, BadJsonItem) and item.prefix is not None:
-                    # one bad string: the dialogs that use it are rejected, not the file
-                    values.append(_Unreadable(item.reason, item.detail))
-                elif problem is None:
-                    problem = f"{item.reason}: {item.detail}"
-            lists.append(values)
-        return _Texts(lists[0], lists[1], problem)
+        return _TEXTS.get(f.path, (f.rel, limit), lambda: _read_texts(f, limit))
 
     # ----------------------------------------------------------------- one dialog
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import math
 import re
-from collections.abc import Generator, Iterator
+from collections.abc import Callable, Generator, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -20,7 +20,7 @@ from tio_data.errors import InputDriftError
 from tio_data.io.readers import DEFAULT_MAX_RECORD_BYTES, GZIP_MAGIC, BadItem
 from tio_data.io.safe_io import NotRegularFileError, open_regular
 
-__all__ = ["MAX_DEPTH", "BadJsonItem", "JsonItem", "iter_json_items"]
+__all__ = ["MAX_DEPTH", "BadJsonItem", "JsonItem", "SkippedJsonItem", "iter_json_items"]
 
 MAX_DEPTH = 128  # levels from the document's root; a record is a few levels deep
 CHUNK = 1 << 20  # bytes per read
@@ -38,17 +38,24 @@ _SKIP_FLAT = re.compile(
     rb"(?:[^\"\[\]{}]++|" + _STR + rb"|\{" + _FLAT + rb"\}|\[" + _FLAT + rb"\])*+", re.DOTALL
 )
 _STRING_BODY = re.compile(rb'(?:[^"\\]++|\\.)*+', re.DOTALL)
-# a whole item nested at most 3 deep, with what follows it up to its comma (or up to the
-# array's end, not taken): what :meth:`_Splitter._run` takes in one regex call
+# a whole item nested at most 4 deep (a VisDial dialog: its rounds' answer options are the
+# 4th level), with what follows it up to its comma (or up to the array's end, not taken):
+# what :meth:`_Splitter._run` takes in one regex call
 _L1 = rb"\{" + _FLAT + rb"\}|\[" + _FLAT + rb"\]"
 _C1 = rb'(?:[^"\[\]{}]++|' + _STR + rb"|" + _L1 + rb")*+"
 _L2 = rb"\{" + _C1 + rb"\}|\[" + _C1 + rb"\]"
 _C2 = rb'(?:[^"\[\]{}]++|' + _STR + rb"|" + _L2 + rb")*+"
 _L3 = rb"\{" + _C2 + rb"\}|\[" + _C2 + rb"\]"
+_C3 = rb'(?:[^"\[\]{}]++|' + _STR + rb"|" + _L3 + rb")*+"
+_L4 = rb"\{" + _C3 + rb"\}|\[" + _C3 + rb"\]"
 _ITEM = re.compile(
-    rb"(" + _L3 + rb"|" + _STR + rb'|[^ \t\n\r,:\[\]{}"]++)[ \t\n\r]*+(?:(,)[ \t\n\r]*+|(?=\]))',
+    rb"(" + _L4 + rb"|" + _STR + rb'|[^ \t\n\r,:\[\]{}"]++)[ \t\n\r]*+(?:(,)[ \t\n\r]*+|(?=\]))',
     re.DOTALL,
 )
+# inside a container: as _SKIP_FLAT, containers up to 3 deep taken whole (skipping a big
+# array of 4-level items, Python sees two brackets an item instead of dozens)
+_SKIP_DEEP = re.compile(_C3, re.DOTALL)
+_DEEP_LEVELS = 3  # the levels _SKIP_DEEP may take whole below the current one
 _BARE = re.compile(rb'[^ \t\n\r,:\[\]{}"]*+')  # a number or a literal
 _SCALAR = re.compile(rb"-?(?:0|[1-9][0-9]*)(?:\.[0-9]+)?(?:[eE][-+]?[0-9]+)?|true|false|null")
 # What may hold a number out of range (19+ digits, a 3-digit exponent: found in the item's
@@ -73,6 +80,16 @@ class JsonItem:
 
 
 @dataclass(frozen=True)
+class SkippedJsonItem:
+    """An item found but not parsed: its index is not among those the reader ``owns``
+    (another scan part's). Its bytes were only walked over, so nothing is known of it,
+    not even whether it is valid JSON: the part that owns it says."""
+
+    index: int
+    prefix: str = "item"
+
+
+@dataclass(frozen=True)
 class BadJsonItem(BadItem):
     """A bad item (``row`` its index), or the unreadable rest of the document."""
 
@@ -87,7 +104,8 @@ def iter_json_items(
     max_item_bytes: int = DEFAULT_MAX_RECORD_BYTES,
     name: str | None = None,
     chunk: int = CHUNK,
-) -> Iterator[JsonItem | BadJsonItem]:
+    owns: Callable[[int], bool] | None = None,
+) -> Iterator[JsonItem | BadJsonItem | SkippedJsonItem]:
     """The items of the array at ``prefix`` of the JSON document at ``path`` (or of the
     arrays at several prefixes, in document order, in one pass: :attr:`JsonItem.prefix`
     says which; a bad item's ``row`` is the index in the array being read). ``name``: how
@@ -110,7 +128,11 @@ def iter_json_items(
 
     A document that holds no array at a prefix ending in ``item`` (``annotations`` is an
     object, a string, or missing) is a schema drift, not bad data: once the document has
-    been read to its end, :class:`~tio_data.errors.InputDriftError` names the path."""
+    been read to its end, :class:`~tio_data.errors.InputDriftError` names the path.
+
+    ``owns(index)``: only the items it accepts are parsed; the others are
+    :class:`SkippedJsonItem` (a scan part reads its share of a big document without
+    parsing the rest, which is most of the cost of reading it)."""
     prefixes = (prefix,) if isinstance(prefix, str) else tuple(prefix)
     try:
         fh = open_regular(path)
@@ -132,14 +154,16 @@ def iter_json_items(
             return
         fh.seek(0)
         splitter = _Splitter(_Buffer(fh, chunk), prefixes, max_item_bytes)
-        yield from _items(splitter, prefixes)
+        yield from _items(splitter, prefixes, owns)
     if splitter.complete:
         missing = splitter.missing_arrays()
         if missing:
             raise InputDriftError(f"{name or path.name}: {missing}")
 
 
-def _items(splitter: _Splitter, prefixes: tuple[str, ...]) -> Iterator[JsonItem | BadJsonItem]:
+def _items(
+    splitter: _Splitter, prefixes: tuple[str, ...], owns: Callable[[int], bool] | None
+) -> Iterator[JsonItem | BadJsonItem | SkippedJsonItem]:
     counts = dict.fromkeys(prefixes, 0)
     last = prefixes[0]
     try:
@@ -147,6 +171,9 @@ def _items(splitter: _Splitter, prefixes: tuple[str, ...]) -> Iterator[JsonItem 
             last = span.prefix
             index = counts[last]
             counts[last] += 1
+            if owns is not None and not owns(index):
+                yield SkippedJsonItem(index, last)
+                continue
             yield _parsed(span, index)
     except _Broken as exc:
         what = "cut short" if exc.cut else f"malformed ({exc})"
@@ -340,7 +367,11 @@ class _Buffer:
         too_deep = depth > MAX_DEPTH
         pos += 1
         while True:
-            skip = _SKIP_FLAT if depth + len(stack) + extra < MAX_DEPTH else _SKIP
+            level = depth + len(stack) + extra
+            if level + _DEEP_LEVELS <= MAX_DEPTH:
+                skip = _SKIP_DEEP
+            else:
+                skip = _SKIP_FLAT if level < MAX_DEPTH else _SKIP
             data, base = self.data, self.base
             pos = base + skip.match(data, pos - base).end()
             if pos == base + len(data):

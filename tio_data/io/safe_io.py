@@ -11,9 +11,11 @@ import errno
 import os
 import stat
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Hashable, Sequence
 from pathlib import Path
-from typing import BinaryIO
+from typing import BinaryIO, Generic, TypeVar
+
+T = TypeVar("T")
 
 
 class UnsafePathError(ValueError):
@@ -50,6 +52,32 @@ RACY_SECONDS = 2.0
 def racy(st: os.stat_result) -> bool:
     """True when a file's identity cannot yet vouch for its content (see RACY_SECONDS)."""
     return st.st_mtime_ns > time.time_ns() - int(RACY_SECONDS * 1e9)
+
+
+class LastFileMemo(Generic[T]):
+    """The value last computed from one file, kept while the file keeps its identity
+    (path, device, inode, size, mtime) and the caller's ``extra`` key: the scan parts of a
+    big document each need what is computed from the whole of it, and a process running
+    several parts computes it once. One entry: a new file replaces it; a file written in
+    the last :data:`RACY_SECONDS` is not kept. Readers must not change the value."""
+
+    def __init__(self) -> None:
+        self._key: tuple[Hashable, ...] | None = None
+        self._value: T | None = None
+
+    def get(self, path: Path, extra: Hashable, compute: Callable[[], T]) -> T:
+        try:
+            st = os.stat(path)
+        except OSError:
+            return compute()  # it says what is wrong with the file
+        key = (os.fspath(path), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, extra)
+        if self._key == key:
+            return self._value  # type: ignore[return-value]
+        self._key = self._value = None  # the old value is freed before the new one is made
+        value = compute()
+        if stat.S_ISREG(st.st_mode) and not racy(st):
+            self._key, self._value = key, value
+        return value
 
 
 def _kind(mode: int) -> str:
