@@ -47,7 +47,7 @@ from tio_data.io.readers import (
     json_lines_size_hint,
     saved_dataset_files,
 )
-from tio_data.io.safe_io import UnsafePathError, confine
+from tio_data.io.safe_io import UnsafePathError, confine, relative_to_root
 
 COCO_FOLDERS = frozenset({"train2014", "val2014", "train2017"})  # COCO's image zips
 OPENIMAGES_FOLDERS = frozenset({"train", "validation", "test"})  # {split}/{ImageID}.jpg
@@ -608,13 +608,8 @@ class RawObject:
 def _display_path(ctx: ReadContext, path: Path) -> str:
     """Relative to the sources root, so records and rejects do not depend on where the
     sources live; an image folder the recipe puts outside the root stays absolute."""
-    root, text = os.fspath(ctx.real_sources_root), os.fspath(path)
-    prefix = root if root.endswith("/") else root + "/"
-    if text.startswith(prefix):  # path.relative_to(root), without building Path objects
-        return text[len(prefix) :]
-    if path.is_relative_to(root):  # the root itself
-        return path.relative_to(root).as_posix()
-    return text
+    text = os.fspath(path)
+    return relative_to_root(text, os.fspath(ctx.real_sources_root)) or text
 
 
 def check_image(ctx: ReadContext, *, path: Path | None, embedded_sha256: str | None) -> ImageInfo:

@@ -39,12 +39,15 @@ def sampled_gray(im: Image.Image) -> Image.Image:
     32 x 32. Point samples first, not an area average of every pixel: averaging a
     full-size decode would cost a fifth of the decode (measured), sampling a few percent,
     and the box filter after it smooths what sampling adds."""
+    return _gray_sample(im, _SAMPLE).resize((_SIDE, _SIDE), Image.Resampling.BOX)
+
+
+def _gray_sample(im: Image.Image, side: int) -> Image.Image:
+    """``im`` point-sampled (Pillow's nearest) to at most ``side`` pixels a side, in gray."""
     w, h = im.size
-    if w > _SAMPLE or h > _SAMPLE:
-        im = im.resize((min(w, _SAMPLE), min(h, _SAMPLE)), Image.Resampling.NEAREST)
-    if im.mode != "L":
-        im = im.convert("L")
-    return im.resize((_SIDE, _SIDE), Image.Resampling.BOX)
+    if w > side or h > side:
+        im = im.resize((min(w, side), min(h, side)), Image.Resampling.NEAREST)
+    return im if im.mode == "L" else im.convert("L")
 
 
 def phash(im: Image.Image) -> int:
@@ -89,12 +92,7 @@ def crop_hashes(im: Image.Image) -> tuple[int, ...]:
     crops (not the training side's: there are fewer evaluation images) finds a cropped
     copy within a few bits of the crop nearest to it. ``im`` is point-sampled to at most
     twice :data:`_SAMPLE` a side in gray once, and the crops are cut from that."""
-    w, h = im.size
-    side = 2 * _SAMPLE
-    if w > side or h > side:
-        im = im.resize((min(w, side), min(h, side)), Image.Resampling.NEAREST)
-    if im.mode != "L":
-        im = im.convert("L")
+    im = _gray_sample(im, 2 * _SAMPLE)
     w, h = im.size
     out = []
     for share in CROP_SHARES:

@@ -135,9 +135,18 @@ def confine(
 
 
 def _is_under(path: str, root: str) -> bool:
-    """``Path(path).is_relative_to(root)`` for the normalized absolute paths realpath gives
-    (no ``.``, ``..``, doubled or trailing slash), without building ``Path`` objects."""
-    return path == root or path.startswith(root if root.endswith("/") else root + "/")
+    return relative_to_root(path, root) is not None
+
+
+def relative_to_root(path: str, root: str) -> str | None:
+    """``Path(path).relative_to(root).as_posix()`` (``"."`` for the root itself), or None
+    when ``path`` is not under ``root``, for normalized absolute paths (no ``.``, ``..``,
+    doubled or trailing slash: what realpath and ``Path`` give), without building ``Path``
+    objects: it runs once or twice per record."""
+    if path == root:
+        return "."
+    prefix = root if root.endswith("/") else root + "/"
+    return path[len(prefix) :] if path.startswith(prefix) else None
 
 
 def _resolved(base: str, relative: str, real_dirs: dict[tuple[str, str], str]) -> str:
