@@ -157,6 +157,12 @@ class Match:
     distance: int
 
 
+# Candidates verified per numpy pass: 2^19 x ~80 bytes of temporaries = ~40 MiB. 2^22 made
+# the build driver's peak RSS 350 MiB higher at any size, and was slower (1.7 s against
+# 1.0 s for the 98M candidates of the tio profile at fraction 0.2: the chunk left the cache).
+CANDIDATES_AT_ONCE = 1 << 19
+
+
 class HammingIndex:
     """Hashes (uint64) indexed for the query "which are within ``max_distance`` bits?".
 
@@ -179,33 +185,36 @@ class HammingIndex:
             order = np.argsort(key, kind="stable")
             self._sorted.append((key[order], order))
 
-    def search(self, queries: np.ndarray, chunk: int = 1 << 22) -> list[Match]:
+    def search(self, queries: np.ndarray, chunk: int = CANDIDATES_AT_ONCE) -> list[Match]:
         """Every (query, indexed) pair within the distance, sorted by query then indexed
-        position; ``chunk`` bounds the candidates verified at once (memory)."""
+        position (:meth:`pairs`, as objects)."""
+        return [
+            Match(query=q, indexed=i, distance=d) for q, i, d in self.pairs(queries, chunk).tolist()
+        ]
+
+    def pairs(self, queries: np.ndarray, chunk: int = CANDIDATES_AT_ONCE) -> np.ndarray:
+        """Every pair within the distance as int64 rows (query, indexed, distance), sorted
+        by query then indexed position; ``chunk`` bounds the candidates verified at once
+        (memory: about 80 bytes each, in the numpy temporaries of one chunk)."""
         queries = np.asarray(queries, dtype=np.uint64)
-        found_q: list[np.ndarray] = []
-        found_i: list[np.ndarray] = []
+        found_q: list[np.ndarray] = [np.zeros(0, np.int64)]
+        found_i: list[np.ndarray] = [np.zeros(0, np.int64)]
         for (shift, width), (keys, order) in zip(self._bands, self._sorted, strict=True):
             qk = _band(queries, shift, width)
             lo = np.searchsorted(keys, qk, side="left")
             hi = np.searchsorted(keys, qk, side="right")
-            counts = hi - lo
-            for q, i in _candidate_chunks(lo, counts, chunk):
+            for q, i in _candidate_chunks(lo, hi - lo, chunk):
                 idx = order[i]
-                dist = popcount64(queries[q] ^ self.hashes[idx])
-                near = dist <= self.max_distance
+                near = popcount64(queries[q] ^ self.hashes[idx]) <= self.max_distance
                 found_q.append(q[near])
                 found_i.append(idx[near])
-        if not found_q:
-            return []
-        q = np.concatenate(found_q)
-        i = np.concatenate(found_i)
-        pairs = np.unique(np.stack([q, i], axis=1), axis=0) if len(q) else np.empty((0, 2))
-        out = []
-        for qi, ii in pairs.tolist():
-            d = hamming(int(queries[qi]), int(self.hashes[ii]))
-            out.append(Match(query=int(qi), indexed=int(ii), distance=d))
-        return out
+        q = np.concatenate(found_q).astype(np.int64)
+        i = np.concatenate(found_i).astype(np.int64)
+        # a pair agreeing on several bands is found once per band
+        key = np.unique(q * np.int64(max(len(self.hashes), 1)) + i)
+        q, i = np.divmod(key, np.int64(max(len(self.hashes), 1)))
+        distance = popcount64(queries[q] ^ self.hashes[i])
+        return np.stack([q, i, distance], axis=1).astype(np.int64)
 
 
 def _band(hashes: np.ndarray, shift: int, width: int) -> np.ndarray:
