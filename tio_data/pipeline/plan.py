@@ -25,6 +25,7 @@ from tio_data.errors import TioDataError
 from tio_data.io.files import atomic_write_text, tmp_path, write_json
 from tio_data.outputs.manifest import ExclusionCounts, MixingEntry
 from tio_data.pipeline.context import BuildContext
+from tio_data.pipeline.executors import release_memory
 from tio_data.pipeline.hashing import hash64
 from tio_data.pipeline.image_stage import image_failures
 from tio_data.pipeline.near_duplicates import NearCopies, find_near_copies
@@ -292,6 +293,7 @@ def make_plan(ctx: BuildContext, analysis: Analysis | None = None) -> PlanSummar
     near = find_near_copies(
         ctx, a, {s: _train_pool(all_pools, train, s, refused[s]) for s in a.sources}
     )
+    release_memory()  # the search's temporaries (~200 MiB at TiO's size), before the tables
     excluded = dict(a.excluded)  # by id and bytes; in exclude mode, near-copies too
     for s in a.sources:
         hit = near.excluded(s)
