@@ -20,11 +20,15 @@ SAMPLE_EXTENSIONS = ("jpg", "json")  # written in this order for every sample
 
 
 _BLOCK = tarfile.BLOCKSIZE  # 512
+_ZEROS = bytes(_BLOCK)  # a member's padding is a slice of it
 _RECORD = tarfile.RECORDSIZE  # 20 blocks: tar files are padded to a multiple of this
 
 
-_WRITE_BUFFER = 1 << 20  # bytes buffered before a write(2): members are ~150 KB JPEGs
-_HASH_QUEUE = 64  # members waiting for the hash thread, at most
+# Bytes gathered before one write(2) and one update of the hash: members are 1-3 KB
+# thumbnails to ~150 KB photos, and per member the hand-over to the hash thread cost more
+# than the hash (hashlib keeps the GIL for an update under 2 KiB).
+_CHUNK = 1 << 20
+_HASH_QUEUE = 8  # chunks waiting for the hash thread, at most (8 MiB)
 
 
 class _BackgroundSha256:
@@ -98,24 +102,38 @@ class ShardWriter:
     """Write one shard: ``with ShardWriter(path) as w: w.add(key, {"jpg": ..., "json": ...})``.
 
     The bytes are those :mod:`tarfile` writes (GNU format, then two zero blocks and
-    padding to a record), but each member is one write of header + data + padding, hashed
-    as it is written: no per-member file object, no second pass over the shard."""
+    padding to a record), gathered into chunks of about :data:`_CHUNK` bytes, each one
+    write and one update of the hash as it is written: no per-member file object, no
+    second pass over the shard."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
         self._tmp = tmp_path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh = open(self._tmp, "wb", buffering=_WRITE_BUFFER)  # noqa: SIM115 - closed in close()/abort()
+        self._fh = open(self._tmp, "wb", buffering=_CHUNK)  # noqa: SIM115 - closed in close()/abort()
         self._hasher = _BackgroundSha256()
+        self._pending: list[bytes] = []  # what is not yet written nor hashed
+        self._pending_bytes = 0
         self._size = 0
         self.items = 0  # tar items (a sample, or with grouped storage an image group)
         self.sha256 = ""
         self.bytes = 0
 
-    def _write(self, data: bytes) -> None:
-        self._fh.write(data)
-        self._hasher.update(data)
-        self._size += len(data)
+    def _write(self, *pieces: bytes) -> None:
+        for piece in pieces:
+            self._pending.append(piece)
+            self._pending_bytes += len(piece)
+        if self._pending_bytes >= _CHUNK:
+            self._flush()
+
+    def _flush(self) -> None:
+        """The pending pieces as one chunk: one write, one hash update."""
+        chunk = b"".join(self._pending)
+        self._pending.clear()
+        self._pending_bytes = 0
+        self._fh.write(chunk)
+        self._hasher.update(chunk)
+        self._size += len(chunk)
 
     def add(self, key: str, files: dict[str, bytes]) -> None:
         if "." in key or "/" in key:
@@ -125,12 +143,14 @@ class ShardWriter:
         for ext in SAMPLE_EXTENSIONS:
             data = files[ext]
             pad = -len(data) % _BLOCK
-            self._write(b"".join((_header(f"{key}.{ext}", len(data)), data, bytes(pad))))
+            self._write(_header(f"{key}.{ext}", len(data)), data, _ZEROS[:pad])
         self.items += 1
 
     def close(self) -> None:
+        self._flush()
         end = 2 * _BLOCK  # the end-of-archive marker, then padding to a whole record
         self._write(bytes(end + (-(self._size + end) % _RECORD)))
+        self._flush()
         self._fh.flush()
         os.fsync(self._fh.fileno())
         self._fh.close()
