@@ -48,6 +48,7 @@ def _tarfile_bytes(samples: list[tuple[str, dict[str, bytes]]]) -> bytes:
 @pytest.mark.parametrize(
     ("n", "jpg_bytes"),
     [
+        (0, (0, 0)),  # an empty shard: the end-of-archive blocks alone
         (60, (0, 3000)),  # thumbnails: the shard is less than one chunk
         (900, (0, 6000)),  # several chunks of small members
         (5, (_CHUNK - 600, 2 * _CHUNK + 700)),  # members larger than a chunk

@@ -208,13 +208,11 @@ class HammingIndex:
                 near = popcount64(queries[q] ^ self.hashes[idx]) <= self.max_distance
                 found_q.append(q[near])
                 found_i.append(idx[near])
-        q = np.concatenate(found_q).astype(np.int64)
-        i = np.concatenate(found_i).astype(np.int64)
-        # a pair agreeing on several bands is found once per band
-        key = np.unique(q * np.int64(max(len(self.hashes), 1)) + i)
-        q, i = np.divmod(key, np.int64(max(len(self.hashes), 1)))
-        distance = popcount64(queries[q] ^ self.hashes[i])
-        return np.stack([q, i, distance], axis=1).astype(np.int64)
+        q, i = np.concatenate(found_q), np.concatenate(found_i)
+        # a pair agreeing on several bands is found once per band: one key per pair
+        n = np.int64(max(len(self.hashes), 1))
+        q, i = np.divmod(np.unique(q * n + i), n)
+        return np.stack([q, i, popcount64(queries[q] ^ self.hashes[i])], axis=1)
 
 
 def _band(hashes: np.ndarray, shift: int, width: int) -> np.ndarray:

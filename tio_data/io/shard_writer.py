@@ -114,7 +114,7 @@ class ShardWriter:
         self._hasher = _BackgroundSha256()
         self._pending: list[bytes] = []  # what is not yet written nor hashed
         self._pending_bytes = 0
-        self._size = 0
+        self._size = 0  # bytes given, written or pending
         self.items = 0  # tar items (a sample, or with grouped storage an image group)
         self.sha256 = ""
         self.bytes = 0
@@ -123,6 +123,7 @@ class ShardWriter:
         for piece in pieces:
             self._pending.append(piece)
             self._pending_bytes += len(piece)
+            self._size += len(piece)
         if self._pending_bytes >= _CHUNK:
             self._flush()
 
@@ -133,7 +134,6 @@ class ShardWriter:
         self._pending_bytes = 0
         self._fh.write(chunk)
         self._hasher.update(chunk)
-        self._size += len(chunk)
 
     def add(self, key: str, files: dict[str, bytes]) -> None:
         if "." in key or "/" in key:
@@ -147,7 +147,6 @@ class ShardWriter:
         self.items += 1
 
     def close(self) -> None:
-        self._flush()
         end = 2 * _BLOCK  # the end-of-archive marker, then padding to a whole record
         self._write(bytes(end + (-(self._size + end) % _RECORD)))
         self._flush()

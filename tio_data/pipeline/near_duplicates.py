@@ -149,7 +149,8 @@ def _first_rows(a: Analysis, rows: dict[str, np.ndarray], hashed: _Hashed) -> _I
     """The distinct images of ``rows`` (per source, scan rows). Positions, not sha256
     strings, are what is compared and sorted (a record without image bytes has nothing to
     compare and is left out)."""
-    at, sources, scan_rows, unhashed = [np.zeros(0, np.int64)], [], [], []
+    none = np.zeros(0, np.int64)  # each list starts with it: no source, no rows
+    at, sources, scan_rows, unhashed = [none], [none], [none], []
     for k, source in enumerate(a.sources):
         r = np.asarray(rows[source], np.int64)
         shas = a.scanned[source].column("image_sha256").take(pa.array(r))
@@ -158,15 +159,14 @@ def _first_rows(a: Analysis, rows: dict[str, np.ndarray], hashed: _Hashed) -> _I
         sources.append(np.full(len(r), k, np.int64))
         scan_rows.append(r)
         unhashed.extend(shas.filter(pa.array(found < 0)).drop_null().chunks)
-    every = np.concatenate(at)
-    distinct, first = np.unique(every, return_index=True)  # first: its first occurrence
+    distinct, first = np.unique(np.concatenate(at), return_index=True)  # first occurrences
     keep = distinct >= 0
     first = first[keep]
     not_hashed = len(pc.unique(pa.chunked_array(unhashed, pa.string())))
     return _Images(
         hashed_row=distinct[keep],
-        source=np.concatenate([np.zeros(0, np.int64), *sources])[first],
-        row=np.concatenate([np.zeros(0, np.int64), *scan_rows])[first],
+        source=np.concatenate(sources)[first],
+        row=np.concatenate(scan_rows)[first],
         not_hashed=not_hashed,
     )
 
